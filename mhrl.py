@@ -1,0 +1,948 @@
+#!/usr/bin/env python
+"""mhrl: "Decoupling Planning from Control: Stable Hierarchical RL with a Learned Metric Space"
+(Mitsuhashi & Ishii) in one file.
+
+A goal-conditioned DDPG + HER agent whose critic is a Metric Residual Network (MRN, Sec. 3.4), so
+that -Q is a quasipseudometric on a learned latent space. A planner proposes latent subgoals on
+the geodesics of that space (Eq. 1, Eq. 8), a decoder turns them into goals (Eq. 4), and a worker,
+trained on hindsight-relabelled goals only (Eq. 3), reaches them. A trajectory regulariser pushes
+the critic towards triangle equality along experienced paths (Eq. 2).
+
+    python mhrl.py --env FetchPush-v4 --worker small
+    python mhrl.py --help
+
+The file reads in the paper's order: settings, environment, MRN critic, worker, planner and
+decoder, replay buffer with HER and triplets, the losses (Eq. 2, 3, 4, 8), acting (Algorithms 2-3),
+training (Algorithm 1), then checkpoints, logging and the command line. tutorial.md derives every
+equation beside the lines below that implement it.
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import math
+import os
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+CHECKPOINT_FORMAT = "mhrl-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+# ==================================================================================================
+# Settings: the authors' defaults (reference-implementation.md). The command line is built from
+# this dataclass, one flag per field, its help the field's description.
+# ==================================================================================================
+def setting(default, help: str, choices=None):
+    return field(default=default, metadata={"help": help, "choices": choices})
+
+
+@dataclass
+class Settings:
+    # What to run
+    env: str = setting("FetchPush-v4", "Gymnasium-Robotics goal-conditioned env id")
+    agent: str = setting("hier", "hier: planner + worker (the paper's method); flat: MRN DDPG+HER baseline",
+                         ["hier", "flat"])
+    worker: str = setting("small", "small: 1 hidden layer of 8; capable: 3 of 256; quadrants: 4 small ones (Sec. 5.4)",
+                          ["small", "capable", "quadrants"])
+    critic: str = setting("mrn", "mrn: Metric Residual Network (Sec. 3.4); concat: the Eq. (10) ablation",
+                          ["mrn", "concat"])
+    hops: int = setting(2, "planner refinement hops N of Eq. (8) and Algorithm 3")
+    reg: Optional[float] = setting(None, "lambda of Eq. (2), the trajectory regulariser weight (default 1 for hier, 0 for flat)")
+    seed: int = setting(0, "seed of every random number the run draws")
+    # Schedule
+    epochs: int = setting(100, "training epochs (an evaluation and a checkpoint after each)")
+    cycles: int = setting(50, "cycles per epoch: collect, then update")
+    episodes: int = setting(20, "episodes collected per cycle, side by side in a vector env")
+    updates: int = setting(40, "gradient updates per cycle")
+    batch_size: int = setting(1024, "transitions per minibatch, and regulariser triplets per minibatch")
+    eval_episodes: int = setting(100, "deterministic evaluation episodes after each epoch")
+    # Optimisation
+    lr: float = setting(1e-3, "Adam learning rate of critic, worker, planner and decoder")
+    gamma: float = setting(0.98, "discount")
+    rho: float = setting(0.9, "Polyak coefficient of the target nets, applied once per cycle")
+    buffer_size: int = setting(1_000_000, "replay capacity in transitions (stored as whole episodes)")
+    relabel_prob: float = setting(0.8, "HER 'future' relabelling probability")
+    action_noise: float = setting(0.2, "Gaussian exploration noise, in units of max action")
+    random_action_prob: float = setting(0.3, "probability of a uniform random action while collecting")
+    action_penalty: float = setting(1.0, "weight of mean((a / max_action)^2) in the worker loss")
+    clip_obs: float = setting(200.0, "clip raw states and goals to +-this before normalising")
+    clip_normalised: float = setting(5.0, "clip normalised inputs to +-this")
+    std_floor: float = setting(0.01, "smallest standard deviation the normalisers divide by")
+    # Networks
+    hidden: int = setting(256, "width of every critic, planner and decoder layer; also the latent size d")
+    metric_dim: int = setting(16, "output size of the symmetric head phi")
+    asym_heads: int = setting(16, "number K of asymmetric heads h_i")
+    small_hidden: int = setting(8, "hidden units of the small worker")
+    capable_hidden: int = setting(256, "hidden units per layer of the capable worker")
+    capable_layers: int = setting(3, "hidden layers of the capable worker")
+    # Machine and files
+    threads: int = setting(0, "torch threads (0: every core this process may use; use 1 per run when running two)")
+    vector: str = setting("auto", "vector env: sync (one process), async (one process per env), auto: sync",
+                          ["auto", "sync", "async"])
+    log: str = setting("", "CSV file that gets one row per epoch")
+    save: str = setting("", "checkpoint rewritten atomically after every epoch")
+    eval: str = setting("", "evaluate this checkpoint, print its success rate and exit")
+    resume: str = setting("", "continue the run saved in this checkpoint")
+
+    @property
+    def lam(self) -> float:
+        if self.reg is not None:
+            return self.reg
+        return 1.0 if self.agent == "hier" else 0.0
+
+
+class UsageError(Exception):
+    """Wrong input from the user: printed as one line, no traceback."""
+
+
+def check_settings(s: Settings) -> None:
+    positive = ["epochs", "cycles", "episodes", "batch_size", "buffer_size", "hidden", "metric_dim",
+                "asym_heads", "small_hidden", "capable_hidden", "capable_layers", "hops"]
+    for name in positive:
+        if getattr(s, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(s, name)}")
+    for name in ["updates", "eval_episodes", "threads"]:
+        if getattr(s, name) < 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(s, name)}")
+    if s.hops > 16:
+        raise UsageError(f"--hops {s.hops} is far beyond the paper's 1-4; use at most 16")
+    if s.reg is not None and not (s.reg >= 0 and math.isfinite(s.reg)):
+        raise UsageError(f"--reg (lambda) must be a finite number >= 0, got {s.reg}")
+    if not 0 < s.gamma < 1:
+        raise UsageError(f"--gamma must lie in (0, 1), got {s.gamma}")
+    for name in ["rho", "relabel_prob", "random_action_prob"]:
+        if not 0 <= getattr(s, name) <= 1:
+            raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(s, name)}")
+    for name in ["lr", "clip_obs", "clip_normalised", "std_floor"]:
+        if not getattr(s, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be > 0, got {getattr(s, name)}")
+    if s.action_noise < 0 or s.action_penalty < 0:
+        raise UsageError("--action-noise and --action-penalty must be >= 0")
+    if s.agent == "flat" and s.reg:
+        raise UsageError("--reg > 0 needs --agent hier: the flat baseline has no regulariser")
+
+
+# ==================================================================================================
+# Environment: Gymnasium-Robotics goal-conditioned tasks, sparse {-1, 0} reward, fixed horizon.
+# ==================================================================================================
+MUJOCO_BREAKS_FETCH_FROM = (3, 12)  # gymnasium-robotics 1.4.2 Fetch/Hand construction fails from here
+
+
+def import_gymnasium():
+    import gymnasium as gym
+    with warnings.catch_warnings(), contextlib.redirect_stderr(open(os.devnull, "w")):
+        warnings.simplefilter("ignore")
+        import gymnasium_robotics
+    gym.register_envs(gymnasium_robotics)
+    return gym
+
+
+@dataclass
+class EnvInfo:
+    """What the agent needs to know about a task."""
+    env_id: str
+    state_dim: int
+    goal_dim: int
+    action_dim: int
+    max_action: float
+    horizon: int
+    reward_shift: float  # added to compute_reward so that success is 0 and failure -1
+    success_key: str  # the info entry that flags success
+    has_quadrants: bool  # the state starts with an (x, y) position centred on the origin (mazes)
+
+
+def probe_env(env_id: str):
+    """Build one env, check it is goal-conditioned, and return (env, EnvInfo)."""
+    gym = import_gymnasium()
+    if env_id not in gym.registry:
+        raise UsageError(f"unknown env '{env_id}'; try FetchPush-v4, FetchPickAndPlace-v4, FetchSlide-v4, "
+                         "HandManipulateEggRotate-v1 or PointMaze_Medium_Diverse_GR-v3")
+    entry = str(gym.registry[env_id].entry_point)
+    if "fetch" in entry.lower() or "hand" in entry.lower():
+        import mujoco
+        version = tuple(int(p) for p in mujoco.__version__.split(".")[:2])
+        if version >= MUJOCO_BREAKS_FETCH_FROM:
+            raise UsageError(f"mujoco {mujoco.__version__} breaks gymnasium-robotics 1.4.2's Fetch and Hand envs; "
+                             "run: pip install 'mujoco<3.12' (requirements.txt pins a working one)")
+    try:
+        env = gym.make(env_id)
+    except Exception as error:  # noqa: BLE001 - an env that cannot be built is the user's input
+        raise UsageError(f"cannot build env '{env_id}': {type(error).__name__}: {error}".splitlines()[0])
+    space = env.observation_space
+    keys = {"observation", "achieved_goal", "desired_goal"}
+    if not (hasattr(space, "spaces") and keys <= set(space.spaces)) or not hasattr(env.unwrapped, "compute_reward"):
+        raise UsageError(f"env '{env_id}' is not goal-conditioned (needs observation/achieved_goal/desired_goal "
+                         "and compute_reward); use a Gymnasium-Robotics goal env")
+    if env.spec.max_episode_steps is None:
+        raise UsageError(f"env '{env_id}' has no episode limit; mhrl needs a fixed horizon")
+    obs, info = env.reset(seed=0)
+    _, _, _, _, info = env.step(env.action_space.sample())
+    success_key = "is_success" if "is_success" in info else "success" if "success" in info else None
+    if success_key is None:
+        raise UsageError(f"env '{env_id}' reports no success flag in info ('is_success' or 'success')")
+    goal = obs["achieved_goal"][None]
+    # Reward on reaching the goal is 0 for Fetch/Hand and 1 for PointMaze: shift it to 0.
+    reward_shift = -float(np.asarray(env.unwrapped.compute_reward(goal, goal, [{}]))[0])
+    info = EnvInfo(env_id=env_id, state_dim=space["observation"].shape[0], goal_dim=space["desired_goal"].shape[0],
+                   action_dim=env.action_space.shape[0], max_action=float(env.action_space.high[0]),
+                   horizon=env.spec.max_episode_steps, reward_shift=reward_shift, success_key=success_key,
+                   has_quadrants=hasattr(env.unwrapped, "maze"))
+    return env, info
+
+
+def make_vector_env(env_id: str, num_envs: int, mode: str):
+    """num_envs copies side by side. Autoreset is off: every task has a fixed horizon, and we reset
+    (with seeds we draw) at the start of each batch of episodes."""
+    gym = import_gymnasium()
+    makers = [lambda: gym.make(env_id) for _ in range(num_envs)]
+    kind = gym.vector.AsyncVectorEnv if mode == "async" else gym.vector.SyncVectorEnv
+    return kind(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+
+
+class Normaliser:
+    """Running mean/std of a vector (in float64), applied as clip((clip(x) - mean) / std)."""
+
+    def __init__(self, size: int, std_floor: float, clip_raw: float, clip_normalised: float):
+        self.sum, self.sumsq, self.count = np.zeros(size), np.zeros(size), 0
+        self.std_floor, self.clip_raw, self.clip_normalised = std_floor, clip_raw, clip_normalised
+        self.mean, self.std = torch.zeros(size), torch.ones(size)
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.clip(x.reshape(-1, self.sum.size), -self.clip_raw, self.clip_raw).astype(np.float64)
+        self.sum += x.sum(0)
+        self.sumsq += (x ** 2).sum(0)
+        self.count += x.shape[0]
+        mean = self.sum / self.count
+        std = np.sqrt(np.maximum(self.std_floor ** 2, self.sumsq / self.count - mean ** 2))
+        self.mean, self.std = torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32)
+
+    def __call__(self, x) -> torch.Tensor:
+        x = torch.as_tensor(x, dtype=torch.float32).clamp(-self.clip_raw, self.clip_raw)
+        return ((x - self.mean) / self.std).clamp(-self.clip_normalised, self.clip_normalised)
+
+    def state_dict(self) -> dict:
+        return {"sum": torch.from_numpy(self.sum), "sumsq": torch.from_numpy(self.sumsq), "count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.sum, self.sumsq, self.count = state["sum"].numpy().copy(), state["sumsq"].numpy().copy(), state["count"]
+        if self.count:
+            self.update(np.zeros((0, self.sum.size)))
+
+
+# ==================================================================================================
+# Networks. Every MLP comes from `mlp`: hidden layers are Linear -> LayerNorm -> ReLU.
+# ==================================================================================================
+def mlp(sizes: list[int], end_with_layer_norm_relu: bool = False) -> nn.Sequential:
+    """Linear layers of the given sizes, LayerNorm + ReLU after each hidden one (and after the
+    last too when end_with_layer_norm_relu, for outputs that must look like an encoder latent)."""
+    layers: list[nn.Module] = []
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(n_in, n_out))
+        if i < len(sizes) - 2 or end_with_layer_norm_relu:
+            layers += [nn.LayerNorm(n_out), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+# --- Critic (Sec. 3.4) ----------------------------------------------------------------------------
+class LatentCritic(nn.Module):
+    """Q(s, a, g) = -distance(e1(s, a), e2(s, g)) with both encoders into one latent space.
+
+    A distance between latents is computed in two steps, `heads(z)` then `distance_between_heads`,
+    so that a latent used in several distances (the planner's waypoints) has its heads computed once.
+    Subclasses define those two steps.
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, goal_dim: int, hidden: int = 256):
+        super().__init__()
+        # The latents end with LayerNorm + ReLU: z1 and z2 (and the planner's z_sub) live in one space.
+        self.e1 = mlp([state_dim + action_dim, hidden, hidden], end_with_layer_norm_relu=True)
+        self.e2 = mlp([state_dim + goal_dim, hidden, hidden], end_with_layer_norm_relu=True)
+
+    def encode_state_action(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """z1 = e1(s, a): (B, S), (B, A) -> (B, d)."""
+        return self.e1(torch.cat([state, action], -1))
+
+    def encode_goal(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """z2 = e2(s, g): (B, S), (B, G) -> (B, d)."""
+        return self.e2(torch.cat([state, goal], -1))
+
+    def latent_distance(self, z_a: torch.Tensor, z_b: torch.Tensor) -> torch.Tensor:
+        """d(z_a, z_b) for latents (B, d), (B, d) -> (B,); -d is the Q_theta(z_a, z_b) of Eq. (1)."""
+        return self.distance_between_heads(self.heads(z_a), self.heads(z_b))
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Q(s, a, g): (B,)."""
+        return -self.latent_distance(self.encode_state_action(state, action), self.encode_goal(state, goal))
+
+
+class MRNCritic(LatentCritic):
+    """Metric Residual Network: d = d_sym + d_asym is a quasipseudometric for any weights.
+
+    d_sym(z1, z2)  = || phi(z1) - phi(z2) ||_2                  (symmetric, a metric on phi-space)
+    d_asym(z1, z2) = max_i [h_i(z1) - h_i(z2)]_+                (asymmetric residual, K heads)
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, goal_dim: int, hidden: int = 256,
+                 metric_dim: int = 16, asym_heads: int = 16):
+        super().__init__(state_dim, action_dim, goal_dim, hidden)
+        self.phi = mlp([hidden, hidden, metric_dim])
+        self.h = mlp([hidden, hidden, asym_heads])
+
+    def heads(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(phi(z), h(z)): (B, d) -> (B, metric_dim), (B, K)."""
+        return self.phi(z), self.h(z)
+
+    def distance_between_heads(self, heads_a, heads_b) -> torch.Tensor:
+        (phi_a, h_a), (phi_b, h_b) = heads_a, heads_b
+        d_sym = torch.linalg.vector_norm(phi_a - phi_b, dim=-1)
+        d_asym = F.relu(h_a - h_b).amax(-1)
+        return d_sym + d_asym
+
+
+class ConcatCritic(LatentCritic):
+    """Appendix F ablation, Eq. (10): Q = -softplus(f([z1; z2])), no metric structure."""
+
+    def __init__(self, state_dim: int, action_dim: int, goal_dim: int, hidden: int = 256):
+        super().__init__(state_dim, action_dim, goal_dim, hidden)
+        self.f = mlp([2 * hidden, hidden, 1])
+
+    def heads(self, z: torch.Tensor) -> torch.Tensor:
+        return z  # nothing is shared between distances: f sees the pair
+
+    def distance_between_heads(self, heads_a, heads_b) -> torch.Tensor:
+        return F.softplus(self.f(torch.cat([heads_a, heads_b], -1))).squeeze(-1)
+
+
+# --- Worker pi_ll(s, g) ---------------------------------------------------------------------------
+def quadrant_of(raw_state: np.ndarray) -> np.ndarray:
+    """Quadrant 0-3 of each state by the sign of its (x, y) position: (x >= 0) + 2 (y >= 0)."""
+    return (raw_state[..., 0] >= 0).astype(np.int64) + 2 * (raw_state[..., 1] >= 0).astype(np.int64)
+
+
+class Worker(nn.Module):
+    """Deterministic goal-conditioned policy: (B, S), (B, G) -> action (B, A) in [-1, 1], in units
+    of the env's max action. With experts=4 it is the quadrant ensemble of Sec. 5.4: each row is
+    acted on (and so trained) by the expert of its state's quadrant only."""
+
+    def __init__(self, state_dim: int, goal_dim: int, action_dim: int, hidden_sizes: list[int], experts: int = 1):
+        super().__init__()
+        self.experts = nn.ModuleList(mlp([state_dim + goal_dim, *hidden_sizes, action_dim]) for _ in range(experts))
+
+    def forward(self, state: torch.Tensor, goal: torch.Tensor, quadrant: Optional[torch.Tensor] = None):
+        x = torch.cat([state, goal], -1)
+        if len(self.experts) == 1:
+            return torch.tanh(self.experts[0](x))
+        every_expert = torch.stack([torch.tanh(expert(x)) for expert in self.experts], 1)  # (B, 4, A)
+        pick = quadrant.view(-1, 1, 1).expand(-1, 1, every_expert.shape[-1])
+        return every_expert.gather(1, pick).squeeze(1)  # other experts get zero gradient from this row
+
+
+# --- Planner pi_hl(z1, z_w) and decoder D_psi (Sec. 4.1) ------------------------------------------
+class Planner(nn.Module):
+    """z_sub = pi_hl(z1, z_w): (B, d), (B, d) -> (B, d), ending in LayerNorm + ReLU like a latent."""
+
+    def __init__(self, latent_dim: int = 256, hidden: int = 256):
+        super().__init__()
+        self.net = mlp([2 * latent_dim, hidden, latent_dim], end_with_layer_norm_relu=True)
+
+    def forward(self, z1: torch.Tensor, z_w: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([z1, z_w], -1))
+
+
+class Decoder(nn.Module):
+    """g = D_psi(z): (B, d) -> (B, G), a goal in normalised goal coordinates."""
+
+    def __init__(self, latent_dim: int, goal_dim: int, hidden: int = 256):
+        super().__init__()
+        self.net = mlp([latent_dim, hidden, goal_dim])
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.net(z)
+
+
+# ==================================================================================================
+# Replay buffer of whole episodes; HER 'future' relabelling; trajectory triplets for Eq. (2).
+# ==================================================================================================
+class EpisodeBuffer:
+    """A ring of whole episodes: state and achieved goal at t = 0..T, goal and action at t = 0..T-1."""
+
+    def __init__(self, capacity_transitions: int, horizon: int, state_dim: int, goal_dim: int, action_dim: int):
+        self.capacity, self.horizon = max(1, capacity_transitions // horizon), horizon
+        T, n = horizon, self.capacity
+        self.data = {"state": np.zeros((n, T + 1, state_dim), np.float32),
+                     "achieved_goal": np.zeros((n, T + 1, goal_dim), np.float32),
+                     "goal": np.zeros((n, T, goal_dim), np.float32),
+                     "action": np.zeros((n, T, action_dim), np.float32)}
+        self.size, self.next = 0, 0
+
+    def store(self, episodes: dict) -> None:
+        n = episodes["action"].shape[0]
+        rows = (self.next + np.arange(n)) % self.capacity
+        for key, array in self.data.items():
+            array[rows] = episodes[key]
+        self.next = int((self.next + n) % self.capacity)
+        self.size = min(self.size + n, self.capacity)
+
+    def state_dict(self) -> dict:
+        return {"size": self.size, "next": self.next,
+                "data": {k: torch.from_numpy(v[:self.size].copy()) for k, v in self.data.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.size, self.next = state["size"], state["next"]
+        for key, array in self.data.items():
+            array[:self.size] = state["data"][key].numpy()
+
+
+def sample_her_transitions(episodes: dict, n_episodes: int, batch_size: int, rng: np.random.Generator,
+                           relabel_prob: float, reward_fn: Callable) -> dict:
+    """Uniform transitions (episode, t) from the first n_episodes; with probability relabel_prob the
+    goal is replaced by the achieved goal of a uniformly drawn later step t' in t+1..T of the same
+    episode ('future' strategy), and every reward is recomputed by the env for the goal it ends up with."""
+    T = episodes["action"].shape[1]
+    episode = rng.integers(0, n_episodes, batch_size)
+    t = rng.integers(0, T, batch_size)
+    relabel = rng.random(batch_size) < relabel_prob
+    future_t = t + 1 + (rng.random(batch_size) * (T - t)).astype(np.int64)  # in t+1 .. T
+    goal = np.where(relabel[:, None], episodes["achieved_goal"][episode, future_t], episodes["goal"][episode, t])
+    next_achieved = episodes["achieved_goal"][episode, t + 1]
+    return {"state": episodes["state"][episode, t], "action": episodes["action"][episode, t],
+            "next_state": episodes["state"][episode, t + 1], "goal": goal,
+            "reward": reward_fn(next_achieved, goal).astype(np.float32),
+            "episode": episode, "t": t, "future_t": np.where(relabel, future_t, -1)}
+
+
+def sample_triplets(episodes: dict, n_episodes: int, batch_size: int, rng: np.random.Generator) -> dict:
+    """Time steps i < j < k of one stored episode for L_Delta: span L = k - i drawn from {2..T-1},
+    i uniform in [0, T - L), j uniform in i+1 .. k-1. Goals are the achieved goals at j and k."""
+    T = episodes["action"].shape[1]
+    episode = rng.integers(0, n_episodes, batch_size)
+    span = rng.integers(2, max(T, 3), batch_size)
+    i = (rng.random(batch_size) * (T - span)).astype(np.int64)
+    j = i + 1 + (rng.random(batch_size) * (span - 1)).astype(np.int64)
+    k = i + span
+    data = episodes
+    return {"state_i": data["state"][episode, i], "action_i": data["action"][episode, i],
+            "state_j": data["state"][episode, j], "action_j": data["action"][episode, j],
+            "goal_j": data["achieved_goal"][episode, j], "goal_k": data["achieved_goal"][episode, k],
+            "span": span.astype(np.float32), "episode": episode, "i": i, "j": j, "k": k}
+
+
+# ==================================================================================================
+# Losses, one function per equation.
+# ==================================================================================================
+def td_target(reward: torch.Tensor, next_q: torch.Tensor, gamma: float) -> torch.Tensor:
+    """r + gamma Q'(s', pi'(s', g), g), clipped to the range of returns of a {-1, 0} reward."""
+    return (reward + gamma * next_q).clamp(-1.0 / (1.0 - gamma), 0.0)
+
+
+def trajectory_regulariser(q_ij: torch.Tensor, q_jk: torch.Tensor, q_ik: torch.Tensor, span: torch.Tensor):
+    """L_Delta of Eq. (2): mean of (Q(s_i,a_i,g_j) + Q(s_j,a_j,g_k) - Q(s_i,a_i,g_k))^2 / (k - i)^2.
+    Zero exactly when Q is additive along the experienced path i -> j -> k (triangle equality)."""
+    return ((q_ij + q_jk - q_ik) ** 2 / span ** 2).mean()
+
+
+def critic_loss(q: torch.Tensor, target: torch.Tensor, regulariser: torch.Tensor, lam: float) -> torch.Tensor:
+    """Eq. (2): L_critic = L_TD + lambda L_Delta."""
+    return F.mse_loss(q, target) + lam * regulariser
+
+
+def worker_loss(q_of_policy: torch.Tensor, action: torch.Tensor, action_penalty: float) -> torch.Tensor:
+    """Eq. (3): L_ll = -E[Q(s, pi_ll(s, g), g)], plus the authors' penalty on (a / max_action)^2."""
+    return -q_of_policy.mean() + action_penalty * (action ** 2).mean()
+
+
+def decoder_loss(decoded_goal: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """Eq. (4): L_D = E || g - D_psi(e2(s, g)) ||^2 (mean over goal coordinates, in normalised units)."""
+    return F.mse_loss(decoded_goal, goal)
+
+
+def refine_waypoints(critic: LatentCritic, worker: Worker, planner: Planner, decoder: Decoder,
+                     state: torch.Tensor, goal: torch.Tensor, quadrant, hops: int,
+                     z_goal: Optional[torch.Tensor] = None, first_context: Optional[torch.Tensor] = None):
+    """Iterative subgoal refinement, Eqs. (5)-(7) with the context re-estimated at every hop (App. A.2).
+
+    z_w^(0) = e2(s, g); for i = 1..N: z1 = e1(s, pi_ll(s, g_w)), z_w^(i) = pi_hl(z1, z_w^(i-1)),
+    g_w = D(z_w^(i)), where g_w before the first hop is the final goal itself.
+    Returns the waypoints [z_w^(0), ..., z_w^(N)] (each (B, d)) and the decoded subgoal D(z_w^(N)).
+    """
+    z_w = critic.encode_goal(state, goal) if z_goal is None else z_goal
+    waypoints, waypoint_goal = [z_w], goal
+    for hop in range(hops):
+        if hop == 0 and first_context is not None:
+            z1 = first_context
+        else:
+            z1 = critic.encode_state_action(state, worker(state, waypoint_goal, quadrant))
+        z_w = planner(z1, z_w)
+        waypoints.append(z_w)
+        waypoint_goal = decoder(z_w)
+    return waypoints, waypoint_goal
+
+
+def planner_objective(critic: LatentCritic, worker: Worker, planner: Planner, decoder: Decoder,
+                      state: torch.Tensor, goal: torch.Tensor, quadrant, hops: int,
+                      z_goal: Optional[torch.Tensor] = None, first_context: Optional[torch.Tensor] = None,
+                      goal_heads=None) -> torch.Tensor:
+    """Eq. (8): J = Q(z1, z_w^(N)) + sum_i Q(z_w^(i), z_w^(i-1)), (B,); Eq. (1) when hops = 1.
+
+    z1 in the first term is the context re-estimated with the worker aimed at the last waypoint.
+    By Eq. (9) applied N times, J <= Q(z1, z_w^(0)) for that same z1.
+    """
+    waypoints, subgoal = refine_waypoints(critic, worker, planner, decoder, state, goal, quadrant, hops,
+                                          z_goal, first_context)
+    heads = [goal_heads if goal_heads is not None else critic.heads(waypoints[0])]
+    heads += [critic.heads(z_w) for z_w in waypoints[1:]]  # each waypoint's heads once, used twice
+    objective = sum(-critic.distance_between_heads(heads[i], heads[i - 1]) for i in range(1, hops + 1))
+    z1 = critic.encode_state_action(state, worker(state, subgoal, quadrant))
+    return objective - critic.distance_between_heads(critic.heads(z1), heads[-1])
+
+
+@contextlib.contextmanager
+def frozen(*modules: nn.Module):
+    """Temporarily stop gradients into the modules' parameters (Algorithm 1, lines 11-16). Graphs
+    built inside still pass gradients *through* the modules, but compute none *for* them."""
+    params = [p for m in modules for p in m.parameters()]
+    previous = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, flag in zip(params, previous):
+            p.requires_grad_(flag)
+
+
+# ==================================================================================================
+# The agent: networks, targets, optimisers, normalisers; acting (Algorithms 2-3); one update.
+# ==================================================================================================
+class Agent:
+    def __init__(self, s: Settings, info: EnvInfo):
+        self.s, self.info = s, info
+        S, G, A, H = info.state_dim, info.goal_dim, info.action_dim, s.hidden
+        if s.critic == "mrn":
+            self.critic = MRNCritic(S, A, G, H, s.metric_dim, s.asym_heads)
+        else:
+            self.critic = ConcatCritic(S, A, G, H)
+        hidden = [s.small_hidden] if s.worker != "capable" else [s.capable_hidden] * s.capable_layers
+        self.worker = Worker(S, G, A, hidden, experts=4 if s.worker == "quadrants" else 1)
+        self.planner = Planner(H, H)
+        self.decoder = Decoder(H, G, H)
+        self.critic_target = self._frozen_copy(self.critic)
+        self.worker_target = self._frozen_copy(self.worker)
+        self.optimisers = {name: torch.optim.Adam(getattr(self, name).parameters(), lr=s.lr)
+                           for name in ["critic", "worker", "planner", "decoder"]}
+        self.state_norm = Normaliser(S, s.std_floor, s.clip_obs, s.clip_normalised)
+        self.goal_norm = Normaliser(G, s.std_floor, s.clip_obs, s.clip_normalised)
+        self.hierarchical = s.agent == "hier"
+
+    @staticmethod
+    def _frozen_copy(module: nn.Module) -> nn.Module:
+        import copy
+        target = copy.deepcopy(module)
+        for p in target.parameters():
+            p.requires_grad_(False)  # targets only ever run forward
+        return target
+
+    def quadrant(self, raw_state: np.ndarray) -> Optional[torch.Tensor]:
+        return torch.from_numpy(quadrant_of(raw_state)) if self.s.worker == "quadrants" else None
+
+    # --- Acting: Algorithm 3 (Algorithm 2 is hops = 1); flat: a = pi_ll(s, g) ---------------------
+    @torch.no_grad()
+    def act(self, raw_state: np.ndarray, raw_goal: np.ndarray, rng: Optional[np.random.Generator] = None):
+        """Actions (n, A) in [-1, 1] for a batch of envs; with rng, the collection noise is added."""
+        state, goal, quadrant = self.state_norm(raw_state), self.goal_norm(raw_goal), self.quadrant(raw_state)
+        if self.hierarchical:
+            _, subgoal = refine_waypoints(self.critic, self.worker, self.planner, self.decoder,
+                                          state, goal, quadrant, self.s.hops)  # Alg. 3 lines 4-12
+            # Keep the decoded goal inside the range the worker saw its goals in.
+            goal = subgoal.clamp(-self.s.clip_normalised, self.s.clip_normalised)
+        action = self.worker(state, goal, quadrant).numpy()  # Alg. 3 line 13
+        if rng is None:
+            return action
+        action = np.clip(action + self.s.action_noise * rng.standard_normal(action.shape), -1.0, 1.0)
+        random = rng.random(action.shape[0]) < self.s.random_action_prob
+        return np.where(random[:, None], rng.uniform(-1.0, 1.0, action.shape), action).astype(np.float32)
+
+    def update_normalisers(self, episodes: dict, rng: np.random.Generator, reward_fn) -> None:
+        """Statistics from HER-relabelled samples of the episodes just stored, as the authors do."""
+        n, T = episodes["action"].shape[:2]
+        sample = sample_her_transitions(episodes, n, n * T, rng, self.s.relabel_prob, reward_fn)
+        self.state_norm.update(sample["state"])
+        self.goal_norm.update(sample["goal"])
+
+    # --- One update, Algorithm 1 lines 7-16, in the authors' order: critic, decoder, planner, worker --
+    def update(self, batch: dict, triplets: Optional[dict]) -> dict:
+        s, gamma = self.s, self.s.gamma
+        critic, worker = self.critic, self.worker
+        state, next_state = self.state_norm(batch["state"]), self.state_norm(batch["next_state"])
+        goal, action = self.goal_norm(batch["goal"]), torch.from_numpy(batch["action"])
+        reward = torch.from_numpy(batch["reward"])
+        quadrant, next_quadrant = self.quadrant(batch["state"]), self.quadrant(batch["next_state"])
+        B = state.shape[0]
+
+        # Line 9: critic, Eq. (2). One forward for the TD batch and the two online triplet terms,
+        # one target forward for the TD bootstrap and the target triplet term.
+        with torch.no_grad():
+            next_action = self.worker_target(next_state, goal, next_quadrant)
+            if triplets is not None:
+                state_i, state_j = self.state_norm(triplets["state_i"]), self.state_norm(triplets["state_j"])
+                action_i, action_j = torch.from_numpy(triplets["action_i"]), torch.from_numpy(triplets["action_j"])
+                goal_j, goal_k = self.goal_norm(triplets["goal_j"]), self.goal_norm(triplets["goal_k"])
+                target_q = self.critic_target(torch.cat([next_state, state_i]), torch.cat([next_action, action_i]),
+                                              torch.cat([goal, goal_k]))
+                next_q, q_ik = target_q[:B], target_q[B:]
+                # Detached target critic for the long edge i -> k, clipped like a TD target: the
+                # regulariser moves the two short edges towards the (slower-moving) direct one.
+                q_ik = q_ik.clamp(-1.0 / (1.0 - gamma), 0.0)
+            else:
+                next_q = self.critic_target(next_state, next_action, goal)
+            y = td_target(reward, next_q, gamma)
+        if triplets is not None:
+            q_all = critic(torch.cat([state, state_i, state_j]), torch.cat([action, action_i, action_j]),
+                           torch.cat([goal, goal_j, goal_k]))
+            q, q_ij, q_jk = q_all[:B], q_all[B:2 * B], q_all[2 * B:]
+            l_delta = trajectory_regulariser(q_ij, q_jk, q_ik, torch.from_numpy(triplets["span"]))
+        else:
+            q = critic(state, action, goal)
+            l_delta = torch.zeros(())
+        l_critic = critic_loss(q, y, l_delta, s.lam)
+        self._step("critic", l_critic)
+
+        # e2(s, g) of the updated critic feeds the decoder, the worker's Q and the planner's z_w^(0).
+        with torch.no_grad():
+            z_goal = critic.encode_goal(state, goal)
+            goal_heads = critic.heads(z_goal)
+
+        losses = {"critic_loss": l_critic.detach(), "td_loss": (l_critic - s.lam * l_delta).detach(),
+                  "reg_loss": l_delta.detach()}
+        if self.hierarchical:
+            # Lines 14-16: decoder, Eq. (4); e2 is frozen because z_goal was computed without gradient.
+            l_decoder = decoder_loss(self.decoder(z_goal), goal)
+            self._step("decoder", l_decoder)
+            losses["decoder_loss"] = l_decoder.detach()
+
+        with frozen(critic):
+            # Line 10's forward pass: Eq. (3) with HER goals only, never planner subgoals.
+            policy_action = worker(state, goal, quadrant)
+            z1 = critic.encode_state_action(state, policy_action)
+            q_policy = -critic.distance_between_heads(critic.heads(z1), goal_heads)
+            l_worker = worker_loss(q_policy, policy_action, s.action_penalty)
+            if self.hierarchical:
+                # Lines 11-13: planner, Eq. (8), with critic, worker and decoder frozen for this step.
+                # z1 = e1(s, pi_ll(s, g)) is the first context, without gradient (App. A.2).
+                with frozen(worker, self.decoder):
+                    objective = planner_objective(critic, worker, self.planner, self.decoder, state, goal,
+                                                  quadrant, s.hops, z_goal, z1.detach(), goal_heads)
+                l_planner = -objective.mean()
+                self._step("planner", l_planner)
+                losses["planner_loss"] = l_planner.detach()
+        self._step("worker", l_worker)  # after the planner step, which used the worker before its update
+        losses["worker_loss"] = l_worker.detach()
+        return losses
+
+    def _step(self, name: str, loss: torch.Tensor) -> None:
+        optimiser = self.optimisers[name]
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+
+    @torch.no_grad()
+    def update_targets(self) -> None:
+        """Algorithm 1 lines 17-19: theta' <- rho theta' + (1 - rho) theta, for critic and worker."""
+        for net, target in [(self.critic, self.critic_target), (self.worker, self.worker_target)]:
+            for p, p_target in zip(net.parameters(), target.parameters()):
+                p_target.mul_(self.s.rho).add_(p, alpha=1.0 - self.s.rho)
+
+    # --- What a checkpoint holds -------------------------------------------------------------------
+    NETWORKS = ["critic", "worker", "planner", "decoder", "critic_target", "worker_target"]
+
+    def state_dict(self, with_training_state: bool = True) -> dict:
+        state = {"networks": {n: getattr(self, n).state_dict() for n in self.NETWORKS},
+                 "normalisers": {"state": self.state_norm.state_dict(), "goal": self.goal_norm.state_dict()}}
+        if with_training_state:
+            state["optimisers"] = {n: o.state_dict() for n, o in self.optimisers.items()}
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in self.NETWORKS:
+            getattr(self, name).load_state_dict(state["networks"][name])
+        self.state_norm.load_state_dict(state["normalisers"]["state"])
+        self.goal_norm.load_state_dict(state["normalisers"]["goal"])
+        if "optimisers" in state:
+            for name, optimiser in self.optimisers.items():
+                optimiser.load_state_dict(state["optimisers"][name])
+
+
+# ==================================================================================================
+# Collection, evaluation and training (Algorithm 1).
+# ==================================================================================================
+def run_episodes(agent: Agent, envs, info: EnvInfo, rng: np.random.Generator, explore: bool) -> tuple[dict, np.ndarray]:
+    """One episode in each env of the vector env, side by side. Returns the episodes (arrays with a
+    leading env axis) and each episode's success flag at its last step."""
+    n, T = envs.num_envs, info.horizon
+    episodes = {"state": np.zeros((n, T + 1, info.state_dim), np.float32),
+                "achieved_goal": np.zeros((n, T + 1, info.goal_dim), np.float32),
+                "goal": np.zeros((n, T, info.goal_dim), np.float32),
+                "action": np.zeros((n, T, info.action_dim), np.float32)}
+    obs, _ = envs.reset(seed=[int(x) for x in rng.integers(0, 2 ** 31 - 1, n)])
+    step_info = {}
+    for t in range(T):
+        episodes["state"][:, t], episodes["achieved_goal"][:, t] = obs["observation"], obs["achieved_goal"]
+        episodes["goal"][:, t] = obs["desired_goal"]
+        action = agent.act(obs["observation"], obs["desired_goal"], rng if explore else None)
+        episodes["action"][:, t] = action
+        obs, _, _, _, step_info = envs.step(action * info.max_action)
+    episodes["state"][:, T], episodes["achieved_goal"][:, T] = obs["observation"], obs["achieved_goal"]
+    return episodes, np.asarray(step_info[info.success_key], dtype=np.float64)
+
+
+def evaluate(agent: Agent, envs, info: EnvInfo, n_episodes: int, rng: np.random.Generator) -> float:
+    """Success rate of n_episodes deterministic episodes (no exploration noise)."""
+    successes = []
+    while len(successes) < n_episodes:
+        successes += list(run_episodes(agent, envs, info, rng, explore=False)[1])
+    return float(np.mean(successes[:n_episodes])) if n_episodes else float("nan")
+
+
+class Trainer:
+    """Algorithm 1 plus the plumbing a long run needs: the replay buffer, the random-number
+    generator, the epoch counter and the accumulated timings, all saved in every checkpoint."""
+
+    def __init__(self, s: Settings):
+        self.s = s
+        self.env, self.info = probe_env(s.env)
+        if s.worker == "quadrants" and not self.info.has_quadrants:
+            raise UsageError(f"--worker quadrants routes by the sign of the (x, y) position of a maze; "
+                             f"'{s.env}' is not a maze env (try PointMaze_Medium_Diverse_GR-v3)")
+        torch.manual_seed(s.seed)
+        self.rng = np.random.default_rng(s.seed)
+        self.agent = Agent(s, self.info)
+        self.buffer = EpisodeBuffer(s.buffer_size, self.info.horizon, self.info.state_dim,
+                                    self.info.goal_dim, self.info.action_dim)
+        compute_reward, shift = self.env.unwrapped.compute_reward, self.info.reward_shift
+        self.reward_fn = lambda achieved, goal: np.asarray(compute_reward(achieved, goal, None), np.float64) + shift
+        self.epoch, self.env_steps, self.updates, self.wall_seconds = 0, 0, 0, 0.0
+        self.envs = None
+
+    def train(self, log_path: str = "", save_path: str = "") -> list[dict]:
+        s, info = self.s, self.info
+        self.envs = self.envs or make_vector_env(s.env, s.episodes, "async" if s.vector == "async" else "sync")
+        rows = []
+        while self.epoch < s.epochs:  # Algorithm 1 line 4
+            start = time.perf_counter()
+            collect_seconds = update_seconds = 0.0
+            sums: dict[str, torch.Tensor] = {}
+            for cycle in range(s.cycles):
+                # Line 5: collect with the current policies (with exploration noise) and store.
+                tick = time.perf_counter()
+                episodes, _ = run_episodes(self.agent, self.envs, info, self.rng, explore=True)
+                self.buffer.store(episodes)
+                self.agent.update_normalisers(episodes, self.rng, self.reward_fn)
+                self.env_steps += s.episodes * info.horizon
+                collect_seconds += time.perf_counter() - tick
+                # Lines 6-16: updates on HER minibatches (lines 7-8) and regulariser triplets.
+                tick = time.perf_counter()
+                for _ in range(s.updates):
+                    batch = sample_her_transitions(self.buffer.data, self.buffer.size, s.batch_size, self.rng,
+                                                   s.relabel_prob, self.reward_fn)
+                    triplets = (sample_triplets(self.buffer.data, self.buffer.size, s.batch_size, self.rng)
+                                if s.lam > 0 else None)
+                    for key, value in self.agent.update(batch, triplets).items():
+                        sums[key] = sums.get(key, 0.0) + value
+                    self.updates += 1
+                self.agent.update_targets()  # lines 17-19, once per cycle as the authors do
+                update_seconds += time.perf_counter() - tick
+                bad = [k for k, v in sums.items() if not torch.isfinite(torch.as_tensor(v))]
+                if bad:
+                    raise TrainingDiverged(f"{bad[0]} became {float(sums[bad[0]])} in epoch {self.epoch + 1}, "
+                                           f"cycle {cycle + 1}")
+            tick = time.perf_counter()
+            eval_rng = np.random.default_rng([s.seed, self.epoch, 1])  # evaluation never moves self.rng
+            success = evaluate(self.agent, self.envs, info, s.eval_episodes, eval_rng)
+            eval_seconds = time.perf_counter() - tick
+            self.epoch += 1
+            epoch_seconds = time.perf_counter() - start
+            self.wall_seconds += epoch_seconds
+            n_updates = max(1, s.cycles * s.updates)
+            row = {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
+                   "success_rate": success,
+                   **{k: float(sums.get(k, float("nan"))) / n_updates
+                      for k in ["critic_loss", "td_loss", "reg_loss", "worker_loss", "planner_loss", "decoder_loss"]},
+                   "collect_seconds": collect_seconds, "update_seconds": update_seconds,
+                   "eval_seconds": eval_seconds, "epoch_seconds": epoch_seconds, "wall_seconds": self.wall_seconds}
+            rows.append(row)
+            print(f"epoch {self.epoch:3d}/{s.epochs} | env steps {self.env_steps:9d} | success {success:.3f} | "
+                  f"critic {row['critic_loss']:.4f} | {epoch_seconds:6.1f} s (collect {collect_seconds:.1f}, "
+                  f"update {update_seconds:.1f}, eval {eval_seconds:.1f})", flush=True)
+            if log_path:
+                append_csv(log_path, row)
+            if save_path:
+                save_checkpoint(self, save_path)
+        return rows
+
+    def close(self) -> None:
+        if self.envs is not None:
+            self.envs.close()
+
+    # --- Resumable state ---------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                "settings": dataclasses.asdict(self.s), "env_info": dataclasses.asdict(self.info),
+                "agent": self.agent.state_dict(),
+                "training": {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
+                             "wall_seconds": self.wall_seconds, "buffer": self.buffer.state_dict(),
+                             "numpy_rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.agent.load_state_dict(state["agent"])
+        training = state["training"]
+        self.epoch, self.env_steps = training["epoch"], training["env_steps"]
+        self.updates, self.wall_seconds = training["updates"], training["wall_seconds"]
+        self.buffer.load_state_dict(training["buffer"])
+        self.rng.bit_generator.state = training["numpy_rng"]
+        torch.set_rng_state(training["torch_rng"])
+
+
+class TrainingDiverged(Exception):
+    """A loss became NaN or infinite."""
+
+
+# ==================================================================================================
+# Plumbing: checkpoints, CSV log, command line.
+# ==================================================================================================
+def save_checkpoint(trainer: Trainer, path: str) -> None:
+    """Write to a temporary file, then rename: a run killed mid-write keeps the previous checkpoint."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    temporary = f"{path}.tmp{os.getpid()}"
+    torch.save(trainer.state_dict(), temporary)
+    os.replace(temporary, path)
+
+
+def load_checkpoint(path: str) -> dict:
+    if not os.path.isfile(path):
+        raise UsageError(f"checkpoint '{path}' does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001
+        raise UsageError(f"cannot read checkpoint '{path}' ({type(error).__name__}); is it a file --save wrote?")
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise UsageError(f"'{path}' is not an mhrl checkpoint")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise UsageError(f"'{path}' is an mhrl checkpoint of version {state.get('version')}; "
+                         f"this mhrl.py reads version {CHECKPOINT_VERSION}")
+    return state
+
+
+def settings_from_checkpoint(state: dict) -> Settings:
+    names = {f.name for f in dataclasses.fields(Settings)}
+    return Settings(**{k: v for k, v in state["settings"].items() if k in names})
+
+
+def append_csv(path: str, row: dict) -> None:
+    new = not os.path.exists(path) or os.path.getsize(path) == 0
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
+    """Settings from the command line, and the names of the flags given explicitly."""
+    import argparse
+    parser = argparse.ArgumentParser(prog="mhrl.py", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(Settings):
+        kind = {"int": int, "float": float, "str": str, "Optional[float]": float}[str(f.type)]
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=f.default,
+                            choices=f.metadata["choices"], help=f.metadata["help"],
+                            metavar=None if f.metadata["choices"] else f.name.upper())
+
+    def error(message: str):
+        raise UsageError(message)
+
+    parser.error = error  # one line, not argparse's usage dump
+    namespace = parser.parse_args(argv)
+    given = {name for name, value in vars(namespace).items() if value != Settings.__dataclass_fields__[name].default}
+    return Settings(**vars(namespace)), given
+
+
+def set_threads(n: int) -> None:
+    torch.set_num_threads(n if n > 0 else max(1, len(os.sched_getaffinity(0))))
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    try:
+        settings, given = parse_args(argv)
+        check_settings(settings)
+        set_threads(settings.threads)
+        if settings.eval:
+            return evaluate_checkpoint(settings, given)
+        if settings.resume:
+            state = load_checkpoint(settings.resume)
+            saved = settings_from_checkpoint(state)
+            clash = sorted(n for n in given - {"epochs", "log", "save", "resume", "threads", "vector"}
+                           if getattr(settings, n) != getattr(saved, n))
+            if clash:
+                raise UsageError(f"--{clash[0].replace('_', '-')} differs from the run being resumed; "
+                                 "a resumed run keeps its settings (only --epochs, --log, --save, --threads may change)")
+            settings = dataclasses.replace(saved, resume=settings.resume, threads=settings.threads,
+                                           vector=settings.vector,
+                                           epochs=settings.epochs if "epochs" in given else saved.epochs,
+                                           log=settings.log if "log" in given else saved.log,
+                                           save=settings.save if "save" in given else (saved.save or settings.resume))
+            trainer = Trainer(settings)
+            trainer.load_state_dict(state)
+        else:
+            trainer = Trainer(settings)
+        try:
+            trainer.train(settings.log, settings.save)
+        finally:
+            trainer.close()
+        return 0
+    except UsageError as error:
+        print(f"mhrl.py: error: {error}", file=sys.stderr)
+        return 2
+    except TrainingDiverged as error:
+        print(f"mhrl.py: training diverged: {error}; the log keeps every finished epoch. "
+              "Try a smaller --lr or --reg.", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("mhrl.py: interrupted; the last checkpoint and log rows are intact", file=sys.stderr)
+        return 130
+
+
+def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
+    state = load_checkpoint(settings.eval)
+    saved = settings_from_checkpoint(state)
+    saved = dataclasses.replace(saved, eval_episodes=settings.eval_episodes, seed=settings.seed,
+                                episodes=settings.episodes if "episodes" in given else saved.episodes)
+    trainer = Trainer(saved)
+    trainer.agent.load_state_dict(state["agent"])
+    envs = make_vector_env(saved.env, saved.episodes, "async" if saved.vector == "async" else "sync")
+    try:
+        success = evaluate(trainer.agent, envs, trainer.info, saved.eval_episodes,
+                           np.random.default_rng([saved.seed, 2]))
+    finally:
+        envs.close()
+    epoch = state["training"]["epoch"]
+    print(f"{saved.env} {saved.agent} agent, {saved.worker} worker, epoch {epoch}: "
+          f"success rate {success:.3f} over {saved.eval_episodes} episodes")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
