@@ -87,12 +87,15 @@ class Settings:
     capable_layers: int = setting(3, "hidden layers of the capable worker")
     # Machine and files
     threads: int = setting(0, "torch threads (0: every core this process may use; use 1 per run when running two)")
-    vector: str = setting("auto", "vector env: sync (one process), async (one process per env), auto: sync",
+    vector: str = setting("auto", "vector env: sync (in this process), async (a process per env, as many "
+                          "stepping at once as there are cores), auto: async when an env step costs > 0.3 ms",
                           ["auto", "sync", "async"])
     log: str = setting("", "CSV file that gets one row per epoch")
     save: str = setting("", "checkpoint rewritten atomically after every epoch")
     eval: str = setting("", "evaluate this checkpoint, print its success rate and exit")
     resume: str = setting("", "continue the run saved in this checkpoint")
+    benchmark: str = setting("", "comma-separated env ids: time one epoch of each at these settings and print "
+                             "the collect/update/eval split, steps/s, updates/s, GFLOP per update and GFLOPS")
 
     @property
     def lam(self) -> float:
@@ -159,6 +162,7 @@ class EnvInfo:
     reward_shift: float  # added to compute_reward so that success is 0 and failure -1
     success_key: str  # the info entry that flags success
     has_quadrants: bool  # the state starts with an (x, y) position centred on the origin (mazes)
+    step_seconds: float = 0.0  # measured cost of one env.step, to choose the vector env
 
 
 def probe_env(env_id: str):
@@ -186,7 +190,10 @@ def probe_env(env_id: str):
     if env.spec.max_episode_steps is None:
         raise UsageError(f"env '{env_id}' has no episode limit; mhrl needs a fixed horizon")
     obs, info = env.reset(seed=0)
-    _, _, _, _, info = env.step(env.action_space.sample())
+    tick = time.perf_counter()
+    for _ in range(20):
+        _, _, _, _, info = env.step(env.action_space.sample())
+    step_seconds = (time.perf_counter() - tick) / 20
     success_key = "is_success" if "is_success" in info else "success" if "success" in info else None
     if success_key is None:
         raise UsageError(f"env '{env_id}' reports no success flag in info ('is_success' or 'success')")
@@ -196,17 +203,23 @@ def probe_env(env_id: str):
     info = EnvInfo(env_id=env_id, state_dim=space["observation"].shape[0], goal_dim=space["desired_goal"].shape[0],
                    action_dim=env.action_space.shape[0], max_action=float(env.action_space.high[0]),
                    horizon=env.spec.max_episode_steps, reward_shift=reward_shift, success_key=success_key,
-                   has_quadrants=hasattr(env.unwrapped, "maze"))
+                   has_quadrants=hasattr(env.unwrapped, "maze"), step_seconds=step_seconds)
     return env, info
 
 
-def make_vector_env(env_id: str, num_envs: int, mode: str):
+def make_vector_env(info: EnvInfo, num_envs: int, mode: str):
     """num_envs copies side by side. Autoreset is off: every task has a fixed horizon, and we reset
-    (with seeds we draw) at the start of each batch of episodes."""
+    (with seeds we draw) at the start of each batch of episodes. A MuJoCo arm or hand step costs
+    ~1 ms, worth a process per env; a PointMaze step costs 0.1 ms, less than the pipe round trip."""
     gym = import_gymnasium()
-    makers = [lambda: gym.make(env_id) for _ in range(num_envs)]
-    kind = gym.vector.AsyncVectorEnv if mode == "async" else gym.vector.SyncVectorEnv
-    return kind(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    makers = [lambda: gym.make(info.env_id) for _ in range(num_envs)]
+    if mode == "auto":
+        mode = "async" if info.step_seconds > 3e-4 and num_envs > 1 else "sync"
+    if mode == "sync":
+        return gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    # No more envs stepping at once than there are cores: more only adds context switches.
+    return gym.vector.AsyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+                                     max_concurrency=available_cores())
 
 
 class Normaliser:
@@ -249,7 +262,8 @@ def mlp(sizes: list[int], end_with_layer_norm_relu: bool = False) -> nn.Sequenti
     for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
         layers.append(nn.Linear(n_in, n_out))
         if i < len(sizes) - 2 or end_with_layer_norm_relu:
-            layers += [nn.LayerNorm(n_out), nn.ReLU()]
+            # In place: LayerNorm's backward needs its input, not its output, so ReLU may overwrite it.
+            layers += [nn.LayerNorm(n_out), nn.ReLU(inplace=True)]
     return nn.Sequential(*layers)
 
 
@@ -713,6 +727,16 @@ def evaluate(agent: Agent, envs, info: EnvInfo, n_episodes: int, rng: np.random.
     return float(np.mean(successes[:n_episodes])) if n_episodes else float("nan")
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 class Trainer:
     """Algorithm 1 plus the plumbing a long run needs: the replay buffer, the random-number
     generator, the epoch counter and the accumulated timings, all saved in every checkpoint."""
@@ -735,7 +759,7 @@ class Trainer:
 
     def train(self, log_path: str = "", save_path: str = "") -> list[dict]:
         s, info = self.s, self.info
-        self.envs = self.envs or make_vector_env(s.env, s.episodes, "async" if s.vector == "async" else "sync")
+        self.envs = self.envs or make_vector_env(info, s.episodes, s.vector)
         rows = []
         while self.epoch < s.epochs:  # Algorithm 1 line 4
             start = time.perf_counter()
@@ -744,7 +768,8 @@ class Trainer:
             for cycle in range(s.cycles):
                 # Line 5: collect with the current policies (with exploration noise) and store.
                 tick = time.perf_counter()
-                episodes, _ = run_episodes(self.agent, self.envs, info, self.rng, explore=True)
+                with torch_threads(1):  # acting is tiny matmuls; leave the other cores to the envs
+                    episodes, _ = run_episodes(self.agent, self.envs, info, self.rng, explore=True)
                 self.buffer.store(episodes)
                 self.agent.update_normalisers(episodes, self.rng, self.reward_fn)
                 self.env_steps += s.episodes * info.horizon
@@ -767,7 +792,8 @@ class Trainer:
                                            f"cycle {cycle + 1}")
             tick = time.perf_counter()
             eval_rng = np.random.default_rng([s.seed, self.epoch, 1])  # evaluation never moves self.rng
-            success = evaluate(self.agent, self.envs, info, s.eval_episodes, eval_rng)
+            with torch_threads(1):
+                success = evaluate(self.agent, self.envs, info, s.eval_episodes, eval_rng)
             eval_seconds = time.perf_counter() - tick
             self.epoch += 1
             epoch_seconds = time.perf_counter() - start
@@ -860,16 +886,21 @@ def append_csv(path: str, row: dict) -> None:
         os.fsync(f.fileno())
 
 
+METAVARS = {"env": "ID", "log": "PATH", "save": "PATH", "eval": "PATH", "resume": "PATH", "benchmark": "IDS"}
+
+
 def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
     """Settings from the command line, and the names of the flags given explicitly."""
     import argparse
-    parser = argparse.ArgumentParser(prog="mhrl.py", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(prog="mhrl.py", description=__doc__.split("\n\n")[0].replace("\n", " "),
+                                     formatter_class=lambda prog: argparse.HelpFormatter(prog, max_help_position=38, width=200))
     for f in dataclasses.fields(Settings):
         kind = {"int": int, "float": float, "str": str, "Optional[float]": float}[str(f.type)]
+        default = "" if f.default in ("", None) else f" [{f.default}]"
         parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=f.default,
-                            choices=f.metadata["choices"], help=f.metadata["help"],
-                            metavar=None if f.metadata["choices"] else f.name.upper())
+                            choices=f.metadata["choices"], help=f.metadata["help"] + default,
+                            metavar=METAVARS.get(f.name, "{" + ",".join(f.metadata["choices"] or []) + "}"
+                                                 if f.metadata["choices"] else kind.__name__.upper()))
 
     def error(message: str):
         raise UsageError(message)
@@ -880,17 +911,23 @@ def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
     return Settings(**vars(namespace)), given
 
 
-def set_threads(n: int) -> None:
-    torch.set_num_threads(n if n > 0 else max(1, len(os.sched_getaffinity(0))))
+def available_cores() -> int:
+    return max(1, len(os.sched_getaffinity(0)))
+
+
+def update_threads(s: Settings) -> int:
+    return s.threads if s.threads > 0 else available_cores()
 
 
 def main(argv: Optional[list[str]] = None) -> int:
     try:
         settings, given = parse_args(argv)
         check_settings(settings)
-        set_threads(settings.threads)
+        torch.set_num_threads(update_threads(settings))
         if settings.eval:
             return evaluate_checkpoint(settings, given)
+        if settings.benchmark:
+            return benchmark(settings)
         if settings.resume:
             state = load_checkpoint(settings.resume)
             saved = settings_from_checkpoint(state)
@@ -932,7 +969,7 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
                                 episodes=settings.episodes if "episodes" in given else saved.episodes)
     trainer = Trainer(saved)
     trainer.agent.load_state_dict(state["agent"])
-    envs = make_vector_env(saved.env, saved.episodes, "async" if saved.vector == "async" else "sync")
+    envs = make_vector_env(trainer.info, saved.episodes, saved.vector)
     try:
         success = evaluate(trainer.agent, envs, trainer.info, saved.eval_episodes,
                            np.random.default_rng([saved.seed, 2]))
@@ -941,6 +978,45 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
     epoch = state["training"]["epoch"]
     print(f"{saved.env} {saved.agent} agent, {saved.worker} worker, epoch {epoch}: "
           f"success rate {success:.3f} over {saved.eval_episodes} episodes")
+    return 0
+
+
+def count_update_flops(trainer: Trainer) -> float:
+    """Matrix-multiply FLOPs (forward and backward) of one update, counted by torch, on a copy of
+    the agent so that the run being measured is not changed by the count."""
+    import copy
+    from torch.utils.flop_counter import FlopCounterMode
+    agent, rng, s = copy.deepcopy(trainer.agent), np.random.default_rng(0), trainer.s
+    buffer = trainer.buffer
+    batch = sample_her_transitions(buffer.data, buffer.size, s.batch_size, rng, s.relabel_prob, trainer.reward_fn)
+    triplets = sample_triplets(buffer.data, buffer.size, s.batch_size, rng) if s.lam > 0 else None
+    with FlopCounterMode(display=False) as counter:
+        agent.update(batch, triplets)
+    return counter.get_total_flops()
+
+
+def benchmark(settings: Settings) -> int:
+    """One epoch per env at the given settings; the figures are the CSV's timing columns."""
+    lines = []
+    for env_id in settings.benchmark.split(","):
+        s = dataclasses.replace(settings, env=env_id.strip(), epochs=1, benchmark="", log="", save="")
+        trainer = Trainer(s)
+        try:
+            row = trainer.train()[-1]
+            gflop = count_update_flops(trainer) / 1e9
+        finally:
+            trainer.close()
+        lines.append(f"{s.env:34s} {row['epoch_seconds']:7.1f} {row['collect_seconds']:7.1f} "
+                     f"{row['update_seconds']:7.1f} {row['eval_seconds']:6.1f} "
+                     f"{row['env_steps'] / row['collect_seconds']:8.0f} {row['updates'] / row['update_seconds']:7.2f} "
+                     f"{gflop:6.2f} {gflop * row['updates'] / row['update_seconds']:7.1f}")
+    print(f"\nbenchmark: --agent {settings.agent} --worker {settings.worker} --hops {settings.hops} "
+          f"--reg {settings.lam:g} --batch-size {settings.batch_size}, {settings.cycles} cycles x {settings.episodes} "
+          f"episodes x {settings.updates} updates, {settings.eval_episodes} eval episodes, "
+          f"{update_threads(settings)} torch threads")
+    print(f"{'env':34s} {'epoch s':>7s} {'collect':>7s} {'update':>7s} {'eval':>6s} {'steps/s':>8s} "
+          f"{'upd/s':>7s} {'GFLOP/u':>6s} {'GFLOPS':>7s}")
+    print("\n".join(lines))
     return 0
 
 
