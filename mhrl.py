@@ -87,9 +87,9 @@ class Settings:
     capable_layers: int = setting(3, "hidden layers of the capable worker")
     # Machine and files
     threads: int = setting(0, "torch threads (0: every core this process may use; use 1 per run when running two)")
-    vector: str = setting("auto", "vector env: sync (in this process), async (a process per env, as many "
-                          "stepping at once as there are cores), auto: async when an env step costs > 0.3 ms",
-                          ["auto", "sync", "async"])
+    vector: str = setting("auto", "vector env: sync (in this process), shards (a process per core), async "
+                          "(Gymnasium's, a process per env); auto: shards when an env step costs > 0.3 ms",
+                          ["auto", "sync", "shards", "async"])
     log: str = setting("", "CSV file that gets one row per epoch")
     save: str = setting("", "checkpoint rewritten atomically after every epoch")
     eval: str = setting("", "evaluate this checkpoint, print its success rate and exit")
@@ -207,19 +207,106 @@ def probe_env(env_id: str):
     return env, info
 
 
+def resolve_vector_mode(info: EnvInfo, num_envs: int, mode: str) -> str:
+    if mode != "auto":
+        return mode
+    return "shards" if info.step_seconds > 3e-4 and num_envs > 1 and available_cores() > 1 else "sync"
+
+
+def make_eval_envs(info: EnvInfo, s: Settings, collection_envs):
+    """Cheap envs (PointMaze) evaluate all episodes side by side in this process, which amortises
+    acting over up to 100 envs; costly ones reuse the collection envs and their processes."""
+    if resolve_vector_mode(info, s.episodes, s.vector) == "sync" and s.eval_episodes > s.episodes:
+        return make_vector_env(info, min(s.eval_episodes, 100), "sync")
+    return collection_envs
+
+
 def make_vector_env(info: EnvInfo, num_envs: int, mode: str):
     """num_envs copies side by side. Autoreset is off: every task has a fixed horizon, and we reset
     (with seeds we draw) at the start of each batch of episodes. A MuJoCo arm or hand step costs
-    ~1 ms, worth a process per env; a PointMaze step costs 0.1 ms, less than the pipe round trip."""
+    ~1 ms, worth spreading over the cores; a PointMaze step costs 0.1 ms, less than a pipe round trip."""
     gym = import_gymnasium()
+    mode = resolve_vector_mode(info, num_envs, mode)
+    if mode == "shards":
+        return ShardedVectorEnv(info.env_id, num_envs, min(num_envs, available_cores()))
     makers = [lambda: gym.make(info.env_id) for _ in range(num_envs)]
-    if mode == "auto":
-        mode = "async" if info.step_seconds > 3e-4 and num_envs > 1 else "sync"
     if mode == "sync":
         return gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    # No more envs stepping at once than there are cores: more only adds context switches.
     return gym.vector.AsyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED,
                                      max_concurrency=available_cores())
+
+
+def _run_shard(pipe, env_id: str, num_envs: int) -> None:
+    """A worker process of ShardedVectorEnv: a SyncVectorEnv of its share of the envs."""
+    gym = import_gymnasium()
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(num_envs)],
+                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    while True:
+        command, data = pipe.recv()
+        if command == "close":
+            envs.close()
+            return
+        try:
+            pipe.send(envs.reset(seed=data) if command == "reset" else envs.step(data))
+        except Exception as error:  # noqa: BLE001 - raised again in the main process
+            pipe.send(error)
+
+
+class ShardedVectorEnv:
+    """The Gymnasium vector-env interface (reset, step, num_envs, close) over one process per core,
+    each stepping a SyncVectorEnv of num_envs / shards envs. Gymnasium's AsyncVectorEnv runs a
+    process per env: 20 processes on 2 cores gave 720 steps/s on FetchPush, fewer than one process."""
+
+    def __init__(self, env_id: str, num_envs: int, shards: int):
+        import multiprocessing
+        context = multiprocessing.get_context("fork")
+        self.num_envs = num_envs
+        self.sizes = [len(part) for part in np.array_split(np.arange(num_envs), shards)]
+        self.pipes, self.processes = [], []
+        for size in self.sizes:
+            here, there = context.Pipe()
+            process = context.Process(target=_run_shard, args=(there, env_id, size), daemon=True)
+            process.start()
+            there.close()
+            self.pipes.append(here)
+            self.processes.append(process)
+
+    def _gather(self, replies: list) -> list:
+        """Concatenate the shards' replies field by field (dicts key by key)."""
+        def join(parts):
+            if isinstance(parts[0], dict):
+                return {key: join([p[key] for p in parts]) for key in parts[0] if all(key in p for p in parts)}
+            return np.concatenate(parts)
+        return [join([reply[i] for reply in replies]) for i in range(len(replies[0]))]
+
+    def _call(self, command: str, per_shard: list) -> list:
+        for pipe, data in zip(self.pipes, per_shard):
+            pipe.send((command, data))
+        replies = [pipe.recv() for pipe in self.pipes]
+        for reply in replies:
+            if isinstance(reply, Exception):
+                raise reply
+        return self._gather(replies)
+
+    def _split(self, values) -> list:
+        starts = np.cumsum([0] + self.sizes)
+        return [values[a:b] for a, b in zip(starts[:-1], starts[1:])]
+
+    def reset(self, seed: list[int]):
+        return tuple(self._call("reset", self._split(list(seed))))
+
+    def step(self, actions: np.ndarray):
+        return tuple(self._call("step", self._split(actions)))
+
+    def open_envs(self) -> None:
+        self.envs = self.envs or make_vector_env(self.info, self.s.episodes, self.s.vector)
+        self.eval_envs = self.eval_envs or make_eval_envs(self.info, self.s, self.envs)
+
+    def close(self) -> None:
+        for pipe, process in zip(self.pipes, self.processes):
+            with contextlib.suppress(OSError):
+                pipe.send(("close", None))
+            process.join(timeout=5)
 
 
 class Normaliser:
@@ -552,7 +639,8 @@ class Agent:
         self.decoder = Decoder(H, G, H)
         self.critic_target = self._frozen_copy(self.critic)
         self.worker_target = self._frozen_copy(self.worker)
-        self.optimisers = {name: torch.optim.Adam(getattr(self, name).parameters(), lr=s.lr)
+        # fused: one kernel per step instead of a dozen small ops per parameter tensor (same maths).
+        self.optimisers = {name: torch.optim.Adam(getattr(self, name).parameters(), lr=s.lr, fused=True)
                            for name in ["critic", "worker", "planner", "decoder"]}
         self.state_norm = Normaliser(S, s.std_floor, s.clip_obs, s.clip_normalised)
         self.goal_norm = Normaliser(G, s.std_floor, s.clip_obs, s.clip_normalised)
@@ -755,12 +843,12 @@ class Trainer:
         compute_reward, shift = self.env.unwrapped.compute_reward, self.info.reward_shift
         self.reward_fn = lambda achieved, goal: np.asarray(compute_reward(achieved, goal, None), np.float64) + shift
         self.epoch, self.env_steps, self.updates, self.wall_seconds = 0, 0, 0, 0.0
-        self.envs = None
+        self.log_rows: list[dict] = []  # one per finished epoch, also kept in the checkpoint
+        self.envs = self.eval_envs = None
 
     def train(self, log_path: str = "", save_path: str = "") -> list[dict]:
         s, info = self.s, self.info
-        self.envs = self.envs or make_vector_env(info, s.episodes, s.vector)
-        rows = []
+        self.open_envs()
         while self.epoch < s.epochs:  # Algorithm 1 line 4
             start = time.perf_counter()
             collect_seconds = update_seconds = 0.0
@@ -793,7 +881,7 @@ class Trainer:
             tick = time.perf_counter()
             eval_rng = np.random.default_rng([s.seed, self.epoch, 1])  # evaluation never moves self.rng
             with torch_threads(1):
-                success = evaluate(self.agent, self.envs, info, s.eval_episodes, eval_rng)
+                success = evaluate(self.agent, self.eval_envs, info, s.eval_episodes, eval_rng)
             eval_seconds = time.perf_counter() - tick
             self.epoch += 1
             epoch_seconds = time.perf_counter() - start
@@ -805,19 +893,23 @@ class Trainer:
                       for k in ["critic_loss", "td_loss", "reg_loss", "worker_loss", "planner_loss", "decoder_loss"]},
                    "collect_seconds": collect_seconds, "update_seconds": update_seconds,
                    "eval_seconds": eval_seconds, "epoch_seconds": epoch_seconds, "wall_seconds": self.wall_seconds}
-            rows.append(row)
+            self.log_rows.append(row)
             print(f"epoch {self.epoch:3d}/{s.epochs} | env steps {self.env_steps:9d} | success {success:.3f} | "
                   f"critic {row['critic_loss']:.4f} | {epoch_seconds:6.1f} s (collect {collect_seconds:.1f}, "
                   f"update {update_seconds:.1f}, eval {eval_seconds:.1f})", flush=True)
-            if log_path:
-                append_csv(log_path, row)
             if save_path:
                 save_checkpoint(self, save_path)
-        return rows
+            if log_path:  # after the checkpoint, which holds every row: a resume rewrites the log from it
+                append_csv(log_path, row)
+        return self.log_rows
+
+    def open_envs(self) -> None:
+        self.envs = self.envs or make_vector_env(self.info, self.s.episodes, self.s.vector)
+        self.eval_envs = self.eval_envs or make_eval_envs(self.info, self.s, self.envs)
 
     def close(self) -> None:
-        if self.envs is not None:
-            self.envs.close()
+        for envs in {id(e): e for e in (self.envs, self.eval_envs) if e is not None}.values():
+            envs.close()
 
     # --- Resumable state ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -825,7 +917,8 @@ class Trainer:
                 "settings": dataclasses.asdict(self.s), "env_info": dataclasses.asdict(self.info),
                 "agent": self.agent.state_dict(),
                 "training": {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
-                             "wall_seconds": self.wall_seconds, "buffer": self.buffer.state_dict(),
+                             "wall_seconds": self.wall_seconds, "log_rows": self.log_rows,
+                             "buffer": self.buffer.state_dict(),
                              "numpy_rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()}}
 
     def load_state_dict(self, state: dict) -> None:
@@ -833,6 +926,7 @@ class Trainer:
         training = state["training"]
         self.epoch, self.env_steps = training["epoch"], training["env_steps"]
         self.updates, self.wall_seconds = training["updates"], training["wall_seconds"]
+        self.log_rows = list(training["log_rows"])
         self.buffer.load_state_dict(training["buffer"])
         self.rng.bit_generator.state = training["numpy_rng"]
         torch.set_rng_state(training["torch_rng"])
@@ -872,6 +966,16 @@ def load_checkpoint(path: str) -> dict:
 def settings_from_checkpoint(state: dict) -> Settings:
     names = {f.name for f in dataclasses.fields(Settings)}
     return Settings(**{k: v for k, v in state["settings"].items() if k in names})
+
+
+def write_csv(path: str, rows: list[dict]) -> None:
+    temporary = f"{path}.tmp{os.getpid()}"
+    with open(temporary, "w", newline="") as f:
+        if rows:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+    os.replace(temporary, path)
 
 
 def append_csv(path: str, row: dict) -> None:
@@ -943,6 +1047,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                                            save=settings.save if "save" in given else (saved.save or settings.resume))
             trainer = Trainer(settings)
             trainer.load_state_dict(state)
+            if settings.log:  # the log as of the checkpoint: drops a row written after it, if any
+                write_csv(settings.log, trainer.log_rows)
         else:
             trainer = Trainer(settings)
         try:
@@ -969,12 +1075,12 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
                                 episodes=settings.episodes if "episodes" in given else saved.episodes)
     trainer = Trainer(saved)
     trainer.agent.load_state_dict(state["agent"])
-    envs = make_vector_env(trainer.info, saved.episodes, saved.vector)
     try:
-        success = evaluate(trainer.agent, envs, trainer.info, saved.eval_episodes,
+        trainer.open_envs()
+        success = evaluate(trainer.agent, trainer.eval_envs, trainer.info, saved.eval_episodes,
                            np.random.default_rng([saved.seed, 2]))
     finally:
-        envs.close()
+        trainer.close()
     epoch = state["training"]["epoch"]
     print(f"{saved.env} {saved.agent} agent, {saved.worker} worker, epoch {epoch}: "
           f"success rate {success:.3f} over {saved.eval_episodes} episodes")

@@ -1,0 +1,137 @@
+"""Before/after figures for the speed notes: mhrl's update against a plain one computing the same maths.
+
+    python results/speed.py [--threads 2] [--repeats 20]
+
+The plain update follows Algorithm 1 literally: each Q in its own critic call, e2(s, g) recomputed
+by the decoder, worker and planner steps, weight gradients for every parameter (only the
+optimiser of the network being trained steps), and Adam's default (non-fused) step. Both start from
+the same weights and minibatch; the script checks that they reach the same losses and parameters
+(up to float rounding), then prints GFLOP per update (counted by torch) and milliseconds per update,
+each variant timed in alternation so that machine noise hits both alike.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import mhrl  # noqa: E402
+
+
+def plain_update(agent: mhrl.Agent, batch: dict, triplets: dict) -> dict:
+    s, gamma, critic, worker = agent.s, agent.s.gamma, agent.critic, agent.worker
+    state, next_state = agent.state_norm(batch["state"]), agent.state_norm(batch["next_state"])
+    goal, action, reward = agent.goal_norm(batch["goal"]), torch.from_numpy(batch["action"]), torch.from_numpy(batch["reward"])
+    state_i, state_j = agent.state_norm(triplets["state_i"]), agent.state_norm(triplets["state_j"])
+    action_i, action_j = torch.from_numpy(triplets["action_i"]), torch.from_numpy(triplets["action_j"])
+    goal_j, goal_k = agent.goal_norm(triplets["goal_j"]), agent.goal_norm(triplets["goal_k"])
+    span = torch.from_numpy(triplets["span"])
+    clip = (-1.0 / (1.0 - gamma), 0.0)
+
+    def step(name, loss):  # gradients reach every parameter; only `name`'s optimiser steps
+        optimiser = agent.optimisers[name]
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+
+    # Critic, Eq. (2): four separate critic calls.
+    y = (reward + gamma * agent.critic_target(next_state, agent.worker_target(next_state, goal), goal).detach()).clamp(*clip)
+    q_ik = agent.critic_target(state_i, action_i, goal_k).detach().clamp(*clip)
+    q = critic(state, action, goal)
+    regulariser = ((critic(state_i, action_i, goal_j) + critic(state_j, action_j, goal_k) - q_ik) ** 2 / span ** 2).mean()
+    l_critic = F.mse_loss(q, y) + s.lam * regulariser
+    step("critic", l_critic)
+    # Decoder, Eq. (4).
+    l_decoder = F.mse_loss(agent.decoder(critic.encode_goal(state, goal).detach()), goal)
+    step("decoder", l_decoder)
+    # Planner, Eq. (8): every distance on its own, every latent recomputed.
+    z_w = critic.encode_goal(state, goal).detach()
+    z1 = critic.encode_state_action(state, worker(state, goal)).detach()
+    objective = 0
+    for _ in range(s.hops):
+        z_sub = agent.planner(z1, z_w)
+        objective = objective - critic.latent_distance(z_sub, z_w)
+        z_w = z_sub
+        z1 = critic.encode_state_action(state, worker(state, agent.decoder(z_w)))
+    objective = objective - critic.latent_distance(z1, z_w)
+    step("planner", -objective.mean())
+    # Worker, Eq. (3).
+    policy_action = worker(state, goal)
+    l_worker = -critic(state, policy_action, goal).mean() + s.action_penalty * (policy_action ** 2).mean()
+    step("worker", l_worker)
+    return {"critic_loss": l_critic.detach(), "decoder_loss": l_decoder.detach(),
+            "planner_loss": (-objective.mean()).detach(), "worker_loss": l_worker.detach()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=20)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    settings = mhrl.Settings()  # the authors' settings: hier, small worker, 2 hops, lambda 1, batch 1024
+    info = mhrl.EnvInfo("FetchPush-v4", 25, 3, 4, 1.0, 50, 0.0, "is_success", False)
+    fast = mhrl.Agent(settings, info)
+    plain, plain_fused = copy.deepcopy(fast), copy.deepcopy(fast)
+    for name, optimiser in plain.optimisers.items():  # Adam's default step, as a plain implementation has
+        plain.optimisers[name] = torch.optim.Adam(getattr(plain, name).parameters(), lr=settings.lr)
+
+    rng = np.random.default_rng(0)
+    n, T = 200, info.horizon
+    episodes = {"state": rng.standard_normal((n, T + 1, 25)).astype(np.float32),
+                "achieved_goal": rng.standard_normal((n, T + 1, 3)).astype(np.float32),
+                "goal": rng.standard_normal((n, T, 3)).astype(np.float32),
+                "action": rng.uniform(-1, 1, (n, T, 4)).astype(np.float32)}
+    for agent in (fast, plain, plain_fused):
+        agent.update_normalisers(episodes, np.random.default_rng(1), lambda a, g: -np.ones(len(a)))
+
+    def reward_fn(achieved, goal):
+        return -(np.linalg.norm(achieved - goal, axis=-1) > 0.5).astype(np.float64)
+
+    def minibatch(seed):
+        r = np.random.default_rng(seed)
+        return (mhrl.sample_her_transitions(episodes, n, settings.batch_size, r, 0.8, reward_fn),
+                mhrl.sample_triplets(episodes, n, settings.batch_size, r))
+
+    # Same maths: from the same weights and data, both updates give the same losses and weights.
+    for seed in range(3):
+        losses_fast, losses_plain = fast.update(*minibatch(seed)), plain_update(plain, *minibatch(seed))
+        for key in losses_plain:
+            assert torch.allclose(losses_fast[key], losses_plain[key], rtol=1e-4, atol=1e-5), key
+    worst = max((p - q).abs().max().item() for name in mhrl.Agent.NETWORKS
+                for p, q in zip(getattr(fast, name).parameters(), getattr(plain, name).parameters()))
+    print(f"same maths: losses agree over 3 updates, largest parameter difference {worst:.2e}")
+
+    variants = [("plain", lambda b: plain_update(plain, *b)),
+                ("plain + fused Adam", lambda b: plain_update(plain_fused, *b)),
+                ("mhrl", lambda b: fast.update(*b))]
+    flops = {}
+    for label, run in variants:
+        with FlopCounterMode(display=False) as counter:
+            run(minibatch(99))
+        flops[label] = counter.get_total_flops() / 1e9
+    seconds = {label: [] for label, _ in variants}
+    for repeat in range(args.repeats):
+        data = minibatch(100 + repeat)
+        for label, run in variants:
+            tick = time.perf_counter()
+            run(data)
+            seconds[label].append(time.perf_counter() - tick)
+    print(f"hierarchical update, batch {settings.batch_size}, {args.threads} torch threads, "
+          f"median of {args.repeats}:")
+    for label, _ in variants:
+        ms = 1000 * float(np.median(seconds[label][2:] or seconds[label]))
+        print(f"  {label:18s}  {flops[label]:6.2f} GFLOP  {ms:7.1f} ms  {flops[label] / ms * 1000:6.1f} GFLOPS")
+
+
+if __name__ == "__main__":
+    main()
