@@ -255,7 +255,8 @@ def _run_shard(pipe, env_id: str, num_envs: int) -> None:
 class ShardedVectorEnv:
     """The Gymnasium vector-env interface (reset, step, num_envs, close) over one process per core,
     each stepping a SyncVectorEnv of num_envs / shards envs. Gymnasium's AsyncVectorEnv runs a
-    process per env: 20 processes on 2 cores gave 720 steps/s on FetchPush, fewer than one process."""
+    process per env; for 20 FetchPush envs with random actions on 2 cores we measured 662 steps/s
+    with it, 813 in one process and 1308 over two shards."""
 
     def __init__(self, env_id: str, num_envs: int, shards: int):
         import multiprocessing
