@@ -532,10 +532,10 @@ def sample_triplets(episodes: dict, n_episodes: int, batch_size: int, rng: np.ra
     i = (rng.random(batch_size) * (T - span)).astype(np.int64)
     j = i + 1 + (rng.random(batch_size) * (span - 1)).astype(np.int64)
     k = i + span
-    data = episodes
-    return {"state_i": data["state"][episode, i], "action_i": data["action"][episode, i],
-            "state_j": data["state"][episode, j], "action_j": data["action"][episode, j],
-            "goal_j": data["achieved_goal"][episode, j], "goal_k": data["achieved_goal"][episode, k],
+    state, action, achieved = episodes["state"], episodes["action"], episodes["achieved_goal"]
+    return {"state_i": state[episode, i], "action_i": action[episode, i],
+            "state_j": state[episode, j], "action_j": action[episode, j],
+            "goal_j": achieved[episode, j], "goal_k": achieved[episode, k],
             "span": span.astype(np.float32), "episode": episode, "i": i, "j": j, "k": k}
 
 
