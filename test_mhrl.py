@@ -547,6 +547,26 @@ def test_bad_input_gives_one_line_error_and_exit_code_2(tmp_path, capsys, args, 
     assert message in lines[0] and "Traceback" not in err
 
 
+def test_nan_loss_stops_the_run_with_a_message_and_keeps_the_finished_epochs(tmp_path, capsys, monkeypatch):
+    """A loss that turns NaN in epoch 2 ends the run with exit code 1 and a one-line message; the log
+    keeps epoch 1's row and the checkpoint stays at epoch 1."""
+    real, calls = mhrl.trajectory_regulariser, []
+
+    def regulariser_that_diverges(*args):
+        calls.append(1)
+        value = real(*args)
+        return value * float("nan") if len(calls) > 6 else value  # 2 cycles x 3 updates = epoch 1
+
+    monkeypatch.setattr(mhrl, "trajectory_regulariser", regulariser_that_diverges)
+    log, checkpoint = tmp_path / "log.csv", tmp_path / "run.pt"
+    rc, out, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--epochs", "3", "--log", str(log),
+                                     "--save", str(checkpoint)])
+    assert rc == 1
+    assert "diverged" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert [int(r["epoch"]) for r in read_csv(log)] == [1]
+    assert torch.load(checkpoint, weights_only=True)["training"]["epoch"] == 1
+
+
 def test_mujoco_3_12_gives_one_line_error_for_fetch(capsys, monkeypatch):
     """With mujoco >= 3.12 (which breaks gymnasium-robotics 1.4.2's Fetch envs) FetchPush fails cleanly."""
     import mujoco

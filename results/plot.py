@@ -4,8 +4,9 @@
     python results/plot.py subgoals CHECKPOINT.pt results/pointmaze_subgoals.png
 
 An experiment folder holds one sub-folder per method, each with one CSV per seed (seed0.csv, ...).
-Curves are success rate against env steps, mean +- standard error over seeds; the table gives each
-method's final success rate (last epoch all its seeds reached) the same way.
+Curves are success rate against env steps, mean +- standard error over seeds. The table's final
+success of a run is its mean over the last 3 epochs that every seed of the method reached (one
+evaluation is only --eval-episodes episodes); the table gives mean +- standard error over seeds.
 """
 from __future__ import annotations
 
@@ -39,7 +40,8 @@ def mean_and_standard_error(curves: list[np.ndarray]) -> tuple[np.ndarray, np.nd
 def plot_curves(folder: str) -> str:
     methods = sorted(d for d in os.listdir(folder) if glob.glob(os.path.join(folder, d, "*.csv")))
     figure, axis = plt.subplots(figsize=(6, 4))
-    table = [f"| method | seeds | env steps | final success (mean ± s.e.) |", "|---|---|---|---|"]
+    table = ["| method | seeds | env steps | updates | wall minutes per run | final success, last 3 epochs (mean ± s.e.) |",
+             "|---|---|---|---|---|---|"]
     for method in methods:
         logs = [read_log(p) for p in sorted(glob.glob(os.path.join(folder, method, "*.csv")))]
         logs = [log for log in logs if log]
@@ -49,7 +51,11 @@ def plot_curves(folder: str) -> str:
         steps = logs[0]["env_steps"][:length]
         axis.plot(steps, mean, label=f"{method} ({len(logs)} seeds)")
         axis.fill_between(steps, mean - error, mean + error, alpha=0.25)
-        table.append(f"| {method} | {len(logs)} | {int(steps[-1]):,} | {mean[-1]:.3f} ± {error[-1]:.3f} |")
+        minutes = np.mean([log["wall_seconds"][length - 1] for log in logs]) / 60
+        final = [log["success_rate"][max(0, length - 3):length].mean() for log in logs]
+        final_error = np.std(final, ddof=1) / np.sqrt(len(final)) if len(final) > 1 else 0.0
+        table.append(f"| {method} | {len(logs)} | {int(steps[-1]):,} | {int(logs[0]['updates'][length - 1]):,} | "
+                     f"{minutes:.1f} | {np.mean(final):.3f} ± {final_error:.3f} |")
     axis.set_xlabel("env steps")
     axis.set_ylabel("success rate")
     axis.set_ylim(-0.02, 1.02)
