@@ -6,7 +6,8 @@ The plain update follows Algorithm 1 literally: each Q in its own critic call, e
 by the decoder, worker and planner steps, weight gradients for every parameter (only the
 optimiser of the network being trained steps), and Adam's default (non-fused) step. Both start from
 the same weights and minibatch; the script checks that they reach the same losses and parameters
-(up to float rounding), then prints GFLOP per update (counted by torch) and milliseconds per update,
+(up to float rounding: Adam divides by the gradient's running scale, so a rounding difference in a
+near-zero gradient can move a parameter by up to a few learning rates), then prints GFLOP per update (counted by torch) and milliseconds per update,
 each variant timed in alternation so that machine noise hits both alike.
 """
 from __future__ import annotations
