@@ -19,6 +19,7 @@ equation beside the lines below that implement it.
 from __future__ import annotations
 
 import contextlib
+import copy
 import csv
 import dataclasses
 import math
@@ -106,6 +107,10 @@ class Settings:
 
 class UsageError(Exception):
     """Wrong input from the user: printed as one line, no traceback."""
+
+
+class TrainingDiverged(Exception):
+    """A loss became NaN or infinite."""
 
 
 def check_settings(s: Settings) -> None:
@@ -649,7 +654,6 @@ class Agent:
 
     @staticmethod
     def _frozen_copy(module: nn.Module) -> nn.Module:
-        import copy
         target = copy.deepcopy(module)
         for p in target.parameters():
             p.requires_grad_(False)  # targets only ever run forward
@@ -933,10 +937,6 @@ class Trainer:
         torch.set_rng_state(training["torch_rng"])
 
 
-class TrainingDiverged(Exception):
-    """A loss became NaN or infinite."""
-
-
 # ==================================================================================================
 # Plumbing: checkpoints, CSV log, command line.
 # ==================================================================================================
@@ -1091,7 +1091,6 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
 def count_update_flops(trainer: Trainer) -> float:
     """Matrix-multiply FLOPs (forward and backward) of one update, counted by torch, on a copy of
     the agent so that the run being measured is not changed by the count."""
-    import copy
     from torch.utils.flop_counter import FlopCounterMode
     agent, rng, s = copy.deepcopy(trainer.agent), np.random.default_rng(0), trainer.s
     buffer = trainer.buffer
