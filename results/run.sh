@@ -6,11 +6,15 @@
 # Each line of the jobs file is "<log path relative to results/> <mhrl.py flags>". A run writes its
 # CSV there and a checkpoint under runs/; a run whose checkpoint exists is resumed, so the script
 # can be started again after an interruption and only finishes what is missing. Each finished
-# run's log is committed at once.
+# run's log is committed at once. The batch runs a copy of mhrl.py taken at its start, so editing
+# mhrl.py while it runs changes none of its runs.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 jobs_file="${1:-results/jobs.txt}"
 mkdir -p runs
+snapshot="runs/mhrl-$(basename "$jobs_file" .txt).py"
+cp mhrl.py "$snapshot"
+export snapshot
 
 run_one() {
   local log="$1"; shift
@@ -18,9 +22,9 @@ run_one() {
   local checkpoint="runs/$name.pt"
   mkdir -p "results/$(dirname "$log")"
   if [[ -f "$checkpoint" ]]; then
-    python mhrl.py --resume "$checkpoint" --log "results/$log" --threads 1 > "runs/$name.out" 2>&1
+    python "$snapshot" --resume "$checkpoint" --log "results/$log" --threads 1 > "runs/$name.out" 2>&1
   else
-    python mhrl.py "$@" --threads 1 --log "results/$log" --save "$checkpoint" > "runs/$name.out" 2>&1
+    python "$snapshot" "$@" --threads 1 --log "results/$log" --save "$checkpoint" > "runs/$name.out" 2>&1
   fi
   local status=$?
   (
