@@ -304,10 +304,6 @@ class ShardedVectorEnv:
     def step(self, actions: np.ndarray):
         return tuple(self._call("step", self._split(actions)))
 
-    def open_envs(self) -> None:
-        self.envs = self.envs or make_vector_env(self.info, self.s.episodes, self.s.vector)
-        self.eval_envs = self.eval_envs or make_eval_envs(self.info, self.s, self.envs)
-
     def close(self) -> None:
         for pipe, process in zip(self.pipes, self.processes):
             with contextlib.suppress(OSError):
