@@ -23,6 +23,7 @@ import copy
 import csv
 import dataclasses
 import math
+import multiprocessing
 import os
 import sys
 import time
@@ -213,6 +214,7 @@ def probe_env(env_id: str):
 
 
 def resolve_vector_mode(info: EnvInfo, num_envs: int, mode: str) -> str:
+    """What --vector auto means for this env: processes only when a step outweighs a pipe round trip."""
     if mode != "auto":
         return mode
     return "shards" if info.step_seconds > 3e-4 and num_envs > 1 and available_cores() > 1 else "sync"
@@ -264,7 +266,6 @@ class ShardedVectorEnv:
     with it, 813 in one process and 1308 over two shards."""
 
     def __init__(self, env_id: str, num_envs: int, shards: int):
-        import multiprocessing
         context = multiprocessing.get_context("fork")
         self.num_envs = num_envs
         self.sizes = [len(part) for part in np.array_split(np.arange(num_envs), shards)]
@@ -909,6 +910,7 @@ class Trainer:
         self.eval_envs = self.eval_envs or make_eval_envs(self.info, self.s, self.envs)
 
     def close(self) -> None:
+        # The evaluation envs may be the collection envs themselves: close each object once.
         for envs in {id(e): e for e in (self.envs, self.eval_envs) if e is not None}.values():
             envs.close()
 
