@@ -89,6 +89,9 @@ class Settings:
     capable_layers: int = setting(3, "hidden layers of the capable worker")
     # Machine and files
     threads: int = setting(0, "torch threads (0: every core this process may use; use 1 per run when running two)")
+    precision: str = setting("auto", "matrix products in fp32, or in bf16 (Linear layers only; heads, distances, losses, "
+                             "optimiser state stay fp32); auto: bf16 where the CPU has AMX-BF16, else fp32",
+                             ["auto", "fp32", "bf16"])
     vector: str = setting("auto", "vector env: sync (in this process), shards (a process per core), async "
                           "(Gymnasium's, a process per env); auto: shards when an env step costs > 0.3 ms",
                           ["auto", "sync", "shards", "async"])
@@ -832,7 +835,7 @@ class Trainer:
     generator, the epoch counter and the accumulated timings, all saved in every checkpoint."""
 
     def __init__(self, s: Settings):
-        self.s = s
+        self.s = s = dataclasses.replace(s, precision=resolve_precision(s.precision))
         self.env, self.info = probe_env(s.env)
         if s.worker == "quadrants" and not self.info.has_quadrants:
             raise UsageError(f"--worker quadrants routes by the sign of the (x, y) position of a maze; "
@@ -840,6 +843,7 @@ class Trainer:
         torch.manual_seed(s.seed)
         self.rng = np.random.default_rng(s.seed)
         self.agent = Agent(s, self.info)
+        use_matmul_precision(self.agent, s.precision)
         self.buffer = EpisodeBuffer(s.buffer_size, self.info.horizon, self.info.state_dim,
                                     self.info.goal_dim, self.info.action_dim)
         compute_reward, shift = self.env.unwrapped.compute_reward, self.info.reward_shift
@@ -894,7 +898,8 @@ class Trainer:
                    **{k: float(sums.get(k, float("nan"))) / n_updates
                       for k in ["critic_loss", "td_loss", "reg_loss", "worker_loss", "planner_loss", "decoder_loss"]},
                    "collect_seconds": collect_seconds, "update_seconds": update_seconds,
-                   "eval_seconds": eval_seconds, "epoch_seconds": epoch_seconds, "wall_seconds": self.wall_seconds}
+                   "eval_seconds": eval_seconds, "epoch_seconds": epoch_seconds, "wall_seconds": self.wall_seconds,
+                   "precision": s.precision}
             self.log_rows.append(row)
             print(f"epoch {self.epoch:3d}/{s.epochs} | env steps {self.env_steps:9d} | success {success:.3f} | "
                   f"critic {row['critic_loss']:.4f} | {epoch_seconds:6.1f} s (collect {collect_seconds:.1f}, "
@@ -933,6 +938,62 @@ class Trainer:
         self.buffer.load_state_dict(training["buffer"])
         self.rng.bit_generator.state = training["numpy_rng"]
         torch.set_rng_state(training["torch_rng"])
+
+
+# ==================================================================================================
+# Precision: bf16 matrix products where the CPU has a bf16 matrix engine (Intel AMX), fp32 elsewhere.
+# Only the products are rounded. Q spans [-1/(1-gamma), 0] = [-50, 0] and bf16 keeps 8 significant
+# bits (values near -30 are 0.125 apart, the size of the TD errors the critic learns from), so the
+# heads' outputs, distances, Q, targets, losses, normalisers, Polyak averaging and Adam stay fp32.
+# ==================================================================================================
+class BF16Linear(nn.Linear):
+    """A hidden layer (a LayerNorm follows) whose product runs in bf16. The fp32 weights, their
+    gradients and the optimiser state are untouched: only the copies fed to the product are
+    rounded, and LayerNorm renormalises the rounded output at once."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        bf16 = torch.bfloat16
+        return F.linear(x.to(bf16), self.weight.to(bf16), self.bias.to(bf16))
+
+
+class FP32Linear(nn.Linear):
+    """An output layer (the MRN heads phi and h, concat's f, the decoder, the worker's action):
+    an fp32 product, whatever the input's dtype, so that everything computed from it is fp32."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.linear(x.float(), self.weight, self.bias)
+
+
+def use_matmul_precision(agent: Agent, precision: str) -> None:
+    """Under bf16, every Linear that a LayerNorm follows becomes a BF16Linear and every other one
+    an FP32Linear. The classes change in place, so parameters, optimisers and checkpoints are the
+    same objects and keys as in fp32; under fp32 nothing is touched."""
+    if precision == "fp32":
+        return
+    for name in agent.NETWORKS:
+        for block in getattr(agent, name).modules():
+            if isinstance(block, nn.Sequential):
+                for i, layer in enumerate(block):
+                    if type(layer) is nn.Linear:
+                        hidden = i + 1 < len(block) and isinstance(block[i + 1], nn.LayerNorm)
+                        layer.__class__ = BF16Linear if hidden else FP32Linear
+
+
+def cpu_has_amx_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """The CPU flag of Intel's bf16 matrix engine (Sapphire Rapids and later). Without it, bf16
+    products are emulated and run ~50x slower than fp32 (AVX2-only CPUs)."""
+    try:
+        with open(cpuinfo) as f:
+            return any(line.startswith("flags") and "amx_bf16" in line.split() for line in f)
+    except OSError:
+        return False
+
+
+def resolve_precision(precision: str) -> str:
+    """auto: bf16 where the CPU has AMX-BF16 (results/ shows it learns as fp32 does), else fp32."""
+    if precision != "auto":
+        return precision
+    return "bf16" if cpu_has_amx_bf16() else "fp32"
 
 
 # ==================================================================================================

@@ -1,4 +1,5 @@
-"""Before/after figures for the speed notes: mhrl's update against a plain one computing the same maths.
+"""Before/after figures for the speed notes: mhrl's update against a plain one computing the same maths,
+and mhrl's update in fp32 against the same update with bf16 matrix products (--precision bf16).
 
     python results/speed.py [--threads 2] [--repeats 20]
 
@@ -82,7 +83,8 @@ def main() -> None:
     settings = mhrl.Settings()  # the authors' settings: hier, small worker, 2 hops, lambda 1, batch 1024
     info = mhrl.EnvInfo("FetchPush-v4", 25, 3, 4, 1.0, 50, 0.0, "is_success", False)
     fast = mhrl.Agent(settings, info)
-    plain, plain_fused = copy.deepcopy(fast), copy.deepcopy(fast)
+    plain, plain_fused, fast_bf16, fast_twin = (copy.deepcopy(fast) for _ in range(4))
+    mhrl.use_matmul_precision(fast_bf16, "bf16")
     for name, optimiser in plain.optimisers.items():  # Adam's default step, as a plain implementation has
         plain.optimisers[name] = torch.optim.Adam(getattr(plain, name).parameters(), lr=settings.lr)
 
@@ -92,7 +94,7 @@ def main() -> None:
                 "achieved_goal": rng.standard_normal((n, T + 1, 3)).astype(np.float32),
                 "goal": rng.standard_normal((n, T, 3)).astype(np.float32),
                 "action": rng.uniform(-1, 1, (n, T, 4)).astype(np.float32)}
-    for agent in (fast, plain, plain_fused):
+    for agent in (fast, plain, plain_fused, fast_bf16, fast_twin):
         agent.update_normalisers(episodes, np.random.default_rng(1), lambda a, g: -np.ones(len(a)))
 
     def reward_fn(achieved, goal):
@@ -111,10 +113,18 @@ def main() -> None:
     worst = max((p - q).abs().max().item() for name in mhrl.Agent.NETWORKS
                 for p, q in zip(getattr(fast, name).parameters(), getattr(plain, name).parameters()))
     print(f"same maths: losses agree over 3 updates, largest parameter difference {worst:.2e}")
+    # bf16 products: the same losses up to bf16 rounding of the products (fp32 heads, distances, losses).
+    losses_bf16, losses_fp32 = fast_bf16.update(*minibatch(50)), fast_twin.update(*minibatch(50))
+    relative = {k: abs(float(losses_bf16[k] - losses_fp32[k])) / max(1e-8, abs(float(losses_fp32[k]))) for k in losses_fp32}
+    print("bf16 against fp32, one update from the same weights, relative loss difference: "
+          + ", ".join(f"{k.replace('_loss', '')} {v:.1e}" for k, v in relative.items()))
+    if not mhrl.cpu_has_amx_bf16():
+        print("note: this CPU has no AMX-BF16; bf16 products are emulated and slow here")
 
     variants = [("plain", lambda b: plain_update(plain, *b)),
                 ("plain + fused Adam", lambda b: plain_update(plain_fused, *b)),
-                ("mhrl", lambda b: fast.update(*b))]
+                ("mhrl", lambda b: fast.update(*b)),
+                ("mhrl bf16", lambda b: fast_bf16.update(*b))]
     flops = {}
     for label, run in variants:
         with FlopCounterMode(display=False) as counter:
