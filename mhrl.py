@@ -89,6 +89,8 @@ class Settings:
     capable_layers: int = setting(3, "hidden layers of the capable worker")
     # Machine and files
     threads: int = setting(0, "torch threads (0: every core this process may use; use 1 per run when running two)")
+    minutes: float = setting(0.0, "stop at the first epoch end after this many minutes of training in this "
+                             "invocation, checkpoint and log written (0: no limit; --resume trains on)")
     precision: str = setting("auto", "matrix products in fp32, or in bf16 (Linear layers only; heads, distances, losses, "
                              "optimiser state stay fp32); auto: bf16 where the CPU has AMX-BF16, else fp32",
                              ["auto", "fp32", "bf16"])
@@ -754,6 +756,7 @@ class Agent:
                 losses["planner_loss"] = l_planner.detach()
         self._step("worker", l_worker)  # after the planner step, which used the worker before its update
         losses["worker_loss"] = l_worker.detach()
+        losses["action_penalty"] = (l_worker + q_policy.mean()).detach()  # the part of l_worker that is not -Q
         return losses
 
     def _step(self, name: str, loss: torch.Tensor) -> None:
@@ -812,11 +815,16 @@ def run_episodes(agent: Agent, envs, info: EnvInfo, rng: np.random.Generator, ex
     return episodes, np.asarray(step_info[info.success_key], dtype=np.float64)
 
 
-def evaluate(agent: Agent, envs, info: EnvInfo, n_episodes: int, rng: np.random.Generator) -> float:
-    """Success rate of n_episodes deterministic episodes (no exploration noise)."""
+def evaluate(agent: Agent, envs, info: EnvInfo, n_episodes: int, rng: np.random.Generator,
+             episodes_out: Optional[list] = None) -> float:
+    """Success rate of n_episodes deterministic episodes (no exploration noise). The episodes
+    themselves are appended to episodes_out when one is given."""
     successes = []
     while len(successes) < n_episodes:
-        successes += list(run_episodes(agent, envs, info, rng, explore=False)[1])
+        episodes, success = run_episodes(agent, envs, info, rng, explore=False)
+        successes += list(success)
+        if episodes_out is not None:
+            episodes_out.append(episodes)
     return float(np.mean(successes[:n_episodes])) if n_episodes else float("nan")
 
 
@@ -855,6 +863,7 @@ class Trainer:
     def train(self, log_path: str = "", save_path: str = "") -> list[dict]:
         s, info = self.s, self.info
         self.open_envs()
+        progress = Progress(self)  # a status line within the epoch (tqdm on a terminal)
         while self.epoch < s.epochs:  # Algorithm 1 line 4
             start = time.perf_counter()
             collect_seconds = update_seconds = 0.0
@@ -875,19 +884,21 @@ class Trainer:
                                                    s.relabel_prob, self.reward_fn)
                     triplets = (sample_triplets(self.buffer.data, self.buffer.size, s.batch_size, self.rng)
                                 if s.lam > 0 else None)
-                    for key, value in self.agent.update(batch, triplets).items():
+                    losses = self.agent.update(batch, triplets)
+                    for key, value in losses.items():
                         sums[key] = sums.get(key, 0.0) + value
                     self.updates += 1
                 self.agent.update_targets()  # lines 17-19, once per cycle as the authors do
                 update_seconds += time.perf_counter() - tick
+                progress.cycle_done(cycle + 1, losses if s.updates else {})
                 bad = [k for k, v in sums.items() if not torch.isfinite(torch.as_tensor(v))]
                 if bad:
                     raise TrainingDiverged(f"{bad[0]} became {float(sums[bad[0]])} in epoch {self.epoch + 1}, "
                                            f"cycle {cycle + 1}")
             tick = time.perf_counter()
-            eval_rng = np.random.default_rng([s.seed, self.epoch, 1])  # evaluation never moves self.rng
             with torch_threads(1):
-                success = evaluate(self.agent, self.eval_envs, info, s.eval_episodes, eval_rng)
+                evaluation = self.evaluate_epoch()
+            success = evaluation["success_rate"]
             eval_seconds = time.perf_counter() - tick
             self.epoch += 1
             epoch_seconds = time.perf_counter() - start
@@ -896,19 +907,41 @@ class Trainer:
             row = {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
                    "success_rate": success,
                    **{k: float(sums.get(k, float("nan"))) / n_updates
-                      for k in ["critic_loss", "td_loss", "reg_loss", "worker_loss", "planner_loss", "decoder_loss"]},
+                      for k in ["critic_loss", "td_loss", "reg_loss", "worker_loss", "action_penalty",
+                                "planner_loss", "decoder_loss"]},
                    "collect_seconds": collect_seconds, "update_seconds": update_seconds,
                    "eval_seconds": eval_seconds, "epoch_seconds": epoch_seconds, "wall_seconds": self.wall_seconds,
+                   **{k: v for k, v in evaluation.items() if k != "success_rate"},
                    "precision": s.precision}
             self.log_rows.append(row)
-            print(f"epoch {self.epoch:3d}/{s.epochs} | env steps {self.env_steps:9d} | success {success:.3f} | "
-                  f"critic {row['critic_loss']:.4f} | {epoch_seconds:6.1f} s (collect {collect_seconds:.1f}, "
-                  f"update {update_seconds:.1f}, eval {eval_seconds:.1f})", flush=True)
+            progress.write(f"epoch {self.epoch:3d}/{s.epochs} | env steps {self.env_steps:9d} | success {success:.3f} | "
+                           f"critic {row['critic_loss']:.4f} | {epoch_seconds:6.1f} s (collect {collect_seconds:.1f}, "
+                           f"update {update_seconds:.1f}, eval {eval_seconds:.1f})")
             if save_path:
                 save_checkpoint(self, save_path)
             if log_path:  # after the checkpoint, which holds every row: a resume rewrites the log from it
                 append_csv(log_path, row)
+            if progress.out_of_time():
+                break
+        progress.close()
         return self.log_rows
+
+    def evaluate_epoch(self) -> dict:
+        """The epoch's success rate and, for the hierarchical agent, what its planner contributes:
+        the same evaluation episodes (same seeds) acted flat, a = pi_ll(s, g), and the diagnostics
+        of `planner_diagnostics` on the states the planner acted from."""
+        s = self.s
+        seed = [s.seed, self.epoch, 1]  # evaluation never moves self.rng
+        episodes: list[dict] = []
+        result = {"success_rate": evaluate(self.agent, self.eval_envs, self.info, s.eval_episodes,
+                                           np.random.default_rng(seed), episodes)}
+        result.update(dict.fromkeys(["success_rate_flat_acting", "bound_gap", "subgoal_to_goal", "subgoal_to_achieved"]))
+        if self.agent.hierarchical and s.eval_episodes:
+            with acting_flat(self.agent):
+                result["success_rate_flat_acting"] = evaluate(self.agent, self.eval_envs, self.info, s.eval_episodes,
+                                                              np.random.default_rng(seed))
+            result.update(planner_diagnostics(self.agent, episodes))
+        return result
 
     def open_envs(self) -> None:
         self.envs = self.envs or make_vector_env(self.info, self.s.episodes, self.s.vector)
@@ -994,6 +1027,128 @@ def resolve_precision(precision: str) -> str:
     if precision != "auto":
         return precision
     return "bf16" if cpu_has_amx_bf16() else "fp32"
+
+
+# ==================================================================================================
+# Diagnostics of the planner, and progress within an epoch.
+# ==================================================================================================
+@contextlib.contextmanager
+def acting_flat(agent: Agent):
+    """Let a hierarchical agent act as the flat baseline does, a = pi_ll(s, g), for a while."""
+    hierarchical, agent.hierarchical = agent.hierarchical, False
+    try:
+        yield
+    finally:
+        agent.hierarchical = hierarchical
+
+
+@torch.no_grad()
+def planner_diagnostics(agent: Agent, episodes: list[dict], max_states: int = 5000) -> dict:
+    """On up to max_states states of the given episodes (evenly spaced), with the goal each was
+    acted towards:
+      bound_gap           mean of Q(z1^(N), z_g) - J: Eq. (9) applied N times says it is >= 0 for an
+                          MRN critic, and 0 when the waypoints lie on a geodesic;
+      subgoal_to_goal     mean distance of the decoded subgoal D(z_w^(N)), as the worker gets it,
+      subgoal_to_achieved from the goal and from the achieved goal of that state, in the env's units."""
+    s, critic = agent.s, agent.critic
+    raw_state = np.concatenate([e["state"][:, :-1].reshape(-1, e["state"].shape[-1]) for e in episodes])
+    raw_goal = np.concatenate([e["goal"].reshape(-1, e["goal"].shape[-1]) for e in episodes])
+    achieved = np.concatenate([e["achieved_goal"][:, :-1].reshape(-1, e["goal"].shape[-1]) for e in episodes])
+    pick = np.linspace(0, len(raw_state) - 1, min(max_states, len(raw_state))).astype(np.int64)
+    raw_state, raw_goal, achieved = raw_state[pick], raw_goal[pick], achieved[pick]
+    state, goal, quadrant = agent.state_norm(raw_state), agent.goal_norm(raw_goal), agent.quadrant(raw_state)
+    networks = (critic, agent.worker, agent.planner, agent.decoder)
+    objective = planner_objective(*networks, state, goal, quadrant, s.hops)
+    _, subgoal = refine_waypoints(*networks, state, goal, quadrant, s.hops)
+    subgoal = subgoal.clamp(-s.clip_normalised, s.clip_normalised)  # as Agent.act hands it to the worker
+    z1 = critic.encode_state_action(state, agent.worker(state, subgoal, quadrant))
+    direct_q = -critic.latent_distance(z1, critic.encode_goal(state, goal))
+    raw_subgoal = (subgoal * agent.goal_norm.std + agent.goal_norm.mean).numpy()
+    return {"bound_gap": float((direct_q - objective).mean()),
+            "subgoal_to_goal": float(np.linalg.norm(raw_subgoal - raw_goal, axis=-1).mean()),
+            "subgoal_to_achieved": float(np.linalg.norm(raw_subgoal - achieved, axis=-1).mean())}
+
+
+def format_duration(seconds: float) -> str:
+    seconds = int(max(0.0, seconds))
+    hours, minutes = divmod(seconds // 60, 60)
+    return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{seconds % 60:02d}s"
+
+
+class Progress:
+    """Where the run is inside an epoch. On a terminal, a tqdm bar on stderr refreshed after every
+    cycle; otherwise (nohup, CI, a pipe) a plain line on stdout at most once a minute. Also owns the
+    --minutes clock, which starts when training starts in this process."""
+
+    PLAIN_EVERY_SECONDS = 60.0
+
+    def __init__(self, trainer: "Trainer"):
+        self.trainer, self.s = trainer, trainer.s
+        self.started = self.epoch_started = time.perf_counter()
+        self.updates_at_epoch_start = trainer.updates
+        self.epoch_seconds: list[float] = []
+        self.last_plain_line = -math.inf
+        s = self.s
+        print(f"mhrl: {s.env} | {s.agent} agent, {s.worker} worker, {s.critic} critic, hops {s.hops}, "
+              f"lambda {s.lam:g} | {s.precision} products | torch threads {update_threads(s)} | epoch {trainer.epoch + 1}"
+              f"/{s.epochs}: {s.cycles} cycles x ({s.episodes} episodes, {s.updates} updates of {s.batch_size})"
+              + (f" | stop after {s.minutes:g} min" if s.minutes else ""), flush=True)
+        self.bar = None
+        if sys.stderr.isatty():
+            try:
+                from tqdm import tqdm
+                self.bar = tqdm(total=s.cycles, file=sys.stderr, leave=False, dynamic_ncols=True)
+            except ImportError:  # tqdm is optional: fall back to plain lines
+                pass
+
+    def cycle_done(self, cycle: int, losses: dict) -> None:
+        now, s, trainer = time.perf_counter(), self.s, self.trainer
+        in_epoch = now - self.epoch_started
+        epoch_eta = in_epoch / cycle * (s.cycles - cycle)
+        epoch_estimate = self.epoch_seconds[-1] if self.epoch_seconds else in_epoch / cycle * s.cycles
+        run_eta = epoch_eta + (s.epochs - trainer.epoch - 1) * epoch_estimate
+        if s.minutes:  # the run ends at the first epoch end after the limit
+            left = 60 * s.minutes - (now - self.started)
+            run_eta = min(run_eta, epoch_eta + max(0.0, math.ceil((left - epoch_eta) / epoch_estimate)) * epoch_estimate)
+        rate = (trainer.updates - self.updates_at_epoch_start) / max(in_epoch, 1e-9)
+        shown = " ".join(f"{k.replace('_loss', '')} {float(losses[k]):.3g}"
+                         for k in ["critic_loss", "worker_loss", "planner_loss"] if k in losses)
+        status = (f"env steps {trainer.env_steps} | {rate:.1f} updates/s | {shown} | "
+                  f"epoch ETA {format_duration(epoch_eta)} | run ETA {format_duration(run_eta)}")
+        if self.bar is not None:
+            self.bar.bar_format = f"epoch {trainer.epoch + 1}/{s.epochs} {{bar:12}} cycle {{n}}/{{total}} | {status}"
+            self.bar.update(cycle - self.bar.n)
+        elif now - self.last_plain_line >= self.PLAIN_EVERY_SECONDS:
+            self.last_plain_line = now
+            print(f"  epoch {trainer.epoch + 1}/{s.epochs} cycle {cycle}/{s.cycles} | {status}", flush=True)
+
+    def write(self, line: str) -> None:
+        """A line of the log that stays on screen, above the bar."""
+        if self.bar is not None:
+            self.bar.clear()
+        print(line, flush=True)
+
+    def out_of_time(self) -> bool:
+        """Called at each epoch end: starts the next epoch's clock and says whether to stop."""
+        now = time.perf_counter()
+        self.epoch_seconds.append(now - self.epoch_started)
+        self.epoch_started, self.updates_at_epoch_start = now, self.trainer.updates
+        stop = bool(self.s.minutes) and now - self.started >= 60 * self.s.minutes and self.trainer.epoch < self.s.epochs
+        if self.bar is not None and not stop:
+            self.bar.bar_format = f"epoch {self.trainer.epoch + 1}/{self.s.epochs} {{bar:12}} cycle {{n}}/{{total}}"
+            self.bar.reset()
+        if stop:
+            self.close()
+            print(f"mhrl: stopping after epoch {self.trainer.epoch}: --minutes {self.s.minutes:g} reached "
+                  f"({(now - self.started) / 60:.1f} min)" + (f"; continue with --resume {self.s.save}" if self.s.save else ""),
+                  flush=True)
+            return True
+        return False
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 # ==================================================================================================
