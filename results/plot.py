@@ -1,17 +1,16 @@
-"""Figures and tables for results/ from the CSV logs of mhrl.py runs.
+"""Figures for results/ from the CSV logs of mhrl.py runs.
 
-    python results/plot.py curves results/exp1_pointmaze      # -> results/exp1_pointmaze.png + a table
+    python results/plot.py curves results/exp1_pointmaze_small ...   # -> results/exp1_pointmaze_small.png, ...
     python results/plot.py subgoals CHECKPOINT.pt results/pointmaze_subgoals.png
 
 An experiment folder holds one sub-folder per method, each with one CSV per seed (seed0.csv, ...).
-Curves are success rate against env steps, mean +- standard error over seeds. The table's final
-success of a run is its mean over the last 3 epochs that every seed of the method reached (one
-evaluation is only --eval-episodes episodes); the table gives mean +- standard error over seeds.
+Curves: success rate against env steps (left) and against wall-clock minutes (right), the line the
+interquartile mean over seeds at each evaluation, the band its 95% stratified-bootstrap interval
+over seeds (rliable, via results/stats.py, which also prints the tables), the dashed line the
+zero-action chance level.
 """
 from __future__ import annotations
 
-import csv
-import glob
 import os
 import sys
 
@@ -21,50 +20,54 @@ matplotlib.use("Agg")  # files only, no screen
 import matplotlib.pyplot as plt
 import numpy as np
 
+import stats  # results/stats.py, beside this file
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def read_log(path: str) -> dict[str, np.ndarray]:
-    rows = list(csv.DictReader(open(path)))
-    return {key: np.array([float(r[key]) for r in rows]) for key in rows[0]} if rows else {}
-
-
-def mean_and_standard_error(curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, int]:
-    """Over the epochs every seed has reached."""
-    length = min(len(c) for c in curves)
-    stacked = np.stack([c[:length] for c in curves])
-    error = stacked.std(0, ddof=1) / np.sqrt(len(curves)) if len(curves) > 1 else np.zeros(length)
-    return stacked.mean(0), error, length
+# Colour by agent and worker, dashes for the concat critic: a method looks the same in every figure.
+STYLES = {"flat": ("tab:blue", "-"), "flat_capable": ("tab:blue", "-"), "flat_mrn": ("tab:blue", "-"),
+          "flat_concat": ("tab:blue", "--"), "hier_reg0": ("tab:orange", "-"), "hier_reg1": ("tab:green", "-"),
+          "hier_quadrants_reg0": ("tab:orange", "-"), "hier_quadrants_reg1": ("tab:green", "-"),
+          "hier_mrn_reg1": ("tab:green", "-"), "hier_concat_reg1": ("tab:green", "--"),
+          "hops1": ("tab:purple", "-"), "hops2": ("tab:green", "-"), "hops4": ("tab:red", "-")}
 
 
 def plot_curves(folder: str) -> str:
-    methods = sorted(d for d in os.listdir(folder) if glob.glob(os.path.join(folder, d, "*.csv")))
-    figure, axis = plt.subplots(figsize=(6, 4))
-    table = ["| method | seeds | env steps | updates | wall minutes per run | final success, last 3 epochs (mean ± s.e.) |",
-             "|---|---|---|---|---|---|"]
-    for method in methods:
-        logs = [read_log(p) for p in sorted(glob.glob(os.path.join(folder, method, "*.csv")))]
-        logs = [log for log in logs if log]
-        if not logs:
-            continue
-        mean, error, length = mean_and_standard_error([log["success_rate"] for log in logs])
-        steps = logs[0]["env_steps"][:length]
-        axis.plot(steps, mean, label=f"{method} ({len(logs)} seeds)")
-        axis.fill_between(steps, mean - error, mean + error, alpha=0.25)
-        minutes = np.mean([log["wall_seconds"][length - 1] for log in logs]) / 60
-        final = [log["success_rate"][max(0, length - 3):length].mean() for log in logs]
-        final_error = np.std(final, ddof=1) / np.sqrt(len(final)) if len(final) > 1 else 0.0
-        table.append(f"| {method} | {len(logs)} | {int(steps[-1]):,} | {int(logs[0]['updates'][length - 1]):,} | "
-                     f"{minutes:.1f} | {np.mean(final):.3f} ± {final_error:.3f} |")
-    axis.set_xlabel("env steps")
-    axis.set_ylabel("success rate")
-    axis.set_ylim(-0.02, 1.02)
-    axis.set_title(os.path.basename(os.path.normpath(folder)))
-    axis.legend(fontsize=8)
-    figure.tight_layout()
+    name = os.path.basename(os.path.normpath(folder))
+    chance = stats.CHANCE[stats.env_of(folder)]
+    figure, (by_steps, by_minutes) = plt.subplots(1, 2, figsize=(11, 4.4), sharey=True)
+    top, seeds = chance, set()
+    for i, (method, runs) in enumerate(stats.method_logs(folder).items()):
+        length = stats.common_length(runs)
+        curves = np.stack([run["success_rate"][:length] for run in runs])  # (seeds, epochs)
+        iqm, low, high = stats.iqm_curve(curves)
+        steps = runs[0]["env_steps"][:length]
+        minutes = np.mean([run["wall_seconds"][:length] for run in runs], axis=0) / 60  # mean over seeds
+        colour, dashes = STYLES.get(method, (None, "-"))
+        for axis, x in [(by_steps, steps), (by_minutes, minutes)]:
+            # Each method drawn thinner than the one before, so that identical curves stay visible.
+            line, = axis.plot(x, iqm, color=colour, ls=dashes, lw=3.0 - 0.5 * i, marker="o", ms=2.5,
+                              label=f"{stats.label(method)} ({len(runs)} seeds)")
+            axis.fill_between(x, low, high, color=line.get_color(), alpha=0.15, lw=0)
+        top, seeds = max(top, high.max()), seeds | {len(runs)}
+    for axis in (by_steps, by_minutes):
+        axis.axhline(chance, color="0.3", ls=":", lw=1.2, label=f"chance, zero action ({chance:g})")
+        axis.grid(alpha=0.3)
+    by_steps.set_xlabel("env steps")
+    by_steps.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
+    by_minutes.set_xlabel("wall-clock minutes (mean over seeds; two runs at a time on 2 cores)")
+    by_steps.set_ylabel("success rate")
+    margin = 0.04 * max(top, 0.05)
+    by_steps.set_ylim(-margin, top + 2 * margin)  # fitted to the bands and the chance line
+    handles, labels = by_steps.get_legend_handles_labels()
+    figure.legend(handles, labels, loc="lower center", ncol=3, fontsize=8.5, frameon=False)
+    figure.suptitle(f"{stats.TITLES.get(name, name)}\n"
+                    f"line: IQM over {' or '.join(map(str, sorted(seeds)))} seeds of the success rate, each point an "
+                    f"evaluation of {stats.flag(folder, '--eval-episodes')} episodes; "
+                    f"band: its 95% CI, stratified bootstrap over seeds", fontsize=9.5)
+    figure.tight_layout(rect=(0, 0.06 * ((len(labels) + 2) // 3), 1, 1))
     out = os.path.normpath(folder) + ".png"
     figure.savefig(out, dpi=120)
-    print("\n".join(table))
+    plt.close(figure)
     print(f"wrote {out}")
     return out
 

@@ -1,0 +1,322 @@
+"""The runs behind results/, on Ray: one `python mhrl.py ... --threads 1` per CPU.
+
+    pip install -r results/requirements.txt
+    python results/run.py results/jobs.txt                       # a local Ray instance, one run per CPU
+    python results/run.py results/jobs.txt --address HOST:6379   # an existing Ray cluster (or RAY_ADDRESS=...)
+    python results/run.py results/jobs.txt --commit              # also git-commit each log as it finishes
+
+Each line of a jobs file is "<log> <mhrl.py flags>", the log's path relative to the jobs file's
+folder (results/ for the jobs files here); `#` starts a comment. Each job is a Ray task that needs
+one CPU and runs mhrl.py in a subprocess with `--threads 1`, its checkpoint, its log as it is being
+written and its output (`NAME.out`) in the runs folder, by default ~/mhrl-runs/<jobs file name>/
+(outside the work tree: a checkpoint holds the replay buffer). As each epoch ends the task sends the
+log back and the runner writes it to its place beside the jobs file, so a cluster needs no shared
+folder for the logs; to resume a job on another node than the one that saved its checkpoint, give
+--runs-dir a folder that every node mounts.
+
+A job whose log already has its --epochs rows is finished and is not run again; a job whose
+checkpoint exists resumes from it (the same numbers as an uninterrupted run), so the runner can be
+started again after an interruption, or with more --epochs in the jobs file. A job that fails is
+reported with the last lines of its output and tried once more (again resuming if it saved a
+checkpoint). Every job runs the copy of mhrl.py taken when the runner started, so mhrl.py can be
+edited while a batch runs.
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import dataclasses
+import fcntl
+import hashlib
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import ray
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TAIL_LINES = 10         # of a failed job's output, in the report
+POLL_SECONDS = 1.0      # how often a task looks at its run's log
+TTY_STATUS_SECONDS = 2  # status line refresh on a terminal; in a file or a pipe, once a minute
+FILE_STATUS_SECONDS = 60
+
+
+@dataclasses.dataclass
+class Job:
+    log: str           # as written in the jobs file, relative to its folder
+    flags: list[str]   # mhrl.py flags, without --log/--save/--threads (the runner adds them)
+
+    @property
+    def name(self) -> str:  # file name stem of its checkpoint and output in the runs folder
+        return os.path.splitext(self.log)[0].replace("/", "-")
+
+    @property
+    def epochs(self) -> int | None:
+        return int(self.flags[self.flags.index("--epochs") + 1]) if "--epochs" in self.flags else None
+
+
+def read_jobs(path: str) -> list[Job]:
+    jobs = []
+    for line in open(path):
+        words = shlex.split(line, comments=True)
+        if words:
+            jobs.append(Job(words[0], words[1:]))
+    names = [job.name for job in jobs]
+    duplicate = next((n for n in names if names.count(n) > 1), None)
+    if duplicate:
+        raise SystemExit(f"run.py: {path} names the log of {duplicate} twice")
+    return jobs
+
+
+def mhrl_command(python: str, snapshot: str, job: Job, log: str, checkpoint: str) -> list[str]:
+    """The one place that knows mhrl.py's rules for starting and resuming a run."""
+    if os.path.exists(checkpoint):
+        # A resumed run keeps its settings; only --epochs, --log, --save and --threads may be given.
+        epochs = ["--epochs", str(job.epochs)] if job.epochs else []
+        return [python, snapshot, "--resume", checkpoint, "--log", log, "--threads", "1", *epochs]
+    # A fresh start: its log and checkpoint paths must be free (the task removes a stale log first).
+    return [python, snapshot, *job.flags, "--log", log, "--save", checkpoint, "--threads", "1"]
+
+
+def log_rows(text: str | None) -> int:
+    return max(0, len(text.strip().splitlines()) - 1) if text else 0  # less the header
+
+
+def read_text(path: str) -> str | None:
+    try:
+        with open(path) as file:
+            return file.read()
+    except FileNotFoundError:
+        return None
+
+
+def finished(job: Job, log_text: str | None) -> bool:
+    """The log has every epoch the job asks for. (A job without --epochs is always resumed, which
+    for a finished checkpoint takes a few seconds.)"""
+    return job.epochs is not None and log_rows(log_text) >= job.epochs
+
+
+# --- The task: one run of mhrl.py on one CPU of the cluster ------------------------------------------
+def die_with_parent():
+    """A preexec_fn: the child gets SIGTERM when the Ray worker that started it dies, so that stopping
+    the runner (or losing a node) leaves no orphaned training run. (mhrl's checkpoints are written
+    atomically.) libc is loaded here, before the fork: the child only makes the system call."""
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    return lambda: prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+
+
+@ray.remote(num_cpus=1, num_returns="streaming", max_retries=0)
+def run_job(source: str, job: Job, runs_dir: str):
+    """Run one job; yield ("started", host), then ("log", text) after each epoch, then
+    ("exit", returncode, last lines of output, log text)."""
+    os.makedirs(runs_dir, exist_ok=True)
+    snapshot = os.path.join(runs_dir, f"mhrl-{hashlib.sha256(source.encode()).hexdigest()[:12]}.py")
+    if not os.path.exists(snapshot):  # written once per node and version of mhrl.py, atomically
+        with open(f"{snapshot}.{os.getpid()}.tmp", "w") as file:
+            file.write(source)
+        os.replace(f"{snapshot}.{os.getpid()}.tmp", snapshot)
+    log, checkpoint, out = (os.path.join(runs_dir, job.name + ext) for ext in (".csv", ".pt", ".out"))
+    if not os.path.exists(checkpoint) and os.path.exists(log):
+        os.remove(log)  # rows of a run that saved no checkpoint cannot be resumed
+    command = mhrl_command(sys.executable, snapshot, job, log, checkpoint)
+    yield ("started", socket.gethostname())
+    with open(out, "w") as output:
+        output.write(f"$ {shlex.join(command)}\n")
+        output.flush()
+        process = subprocess.Popen(command, cwd=runs_dir, stdout=output, stderr=subprocess.STDOUT,
+                                   stdin=subprocess.DEVNULL, preexec_fn=die_with_parent())
+        try:
+            sent = None
+            while True:
+                try:
+                    process.wait(timeout=POLL_SECONDS)
+                    break
+                except subprocess.TimeoutExpired:
+                    pass
+                text = read_text(log)
+                if log_rows(text) != log_rows(sent):
+                    sent = text
+                    yield ("log", text)
+        finally:
+            if process.poll() is None:  # the task was cancelled
+                process.terminate()
+                process.wait()
+    with open(out) as output:
+        tail = output.read().splitlines()[-TAIL_LINES:]
+    yield ("exit", process.returncode, tail, read_text(log))
+
+
+# --- The driver ----------------------------------------------------------------------------------
+def write_atomically(path: str, text: str) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(f"{path}.tmp", "w") as file:
+        file.write(text)
+    os.replace(f"{path}.tmp", path)
+
+
+def commit(path: str, message: str) -> str:
+    """git add + commit of one file, under a lock shared by every runner of this repository (git
+    refuses two commits at once). Returns git's complaint, or '' on success."""
+    folder = os.path.dirname(path)
+    git_dir = subprocess.run(["git", "-C", folder, "rev-parse", "--git-common-dir"],
+                             capture_output=True, text=True).stdout.strip()
+    if not git_dir:
+        return f"{folder} is not in a git repository"
+    with open(os.path.join(folder, git_dir, "mhrl-commit-lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        for git in (["add", "--", path], ["commit", "-q", "-m", message, "--", path]):
+            done = subprocess.run(["git", "-C", folder, *git], capture_output=True, text=True)
+            if done.returncode:
+                return (done.stdout + done.stderr).strip()
+    return ""
+
+
+def duration(seconds: float) -> str:
+    minutes = round(seconds / 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{max(minutes, 1)} min"
+
+
+class Status:
+    """Counts and an ETA from the epochs finished since the start, on one line: rewritten in place
+    on a terminal, printed at most once a minute otherwise."""
+
+    def __init__(self, jobs: list[Job], rows: dict[str, int]):
+        self.jobs, self.rows, self.start_rows = jobs, rows, dict(rows)
+        self.state = {job.name: "queued" for job in jobs}
+        self.start = time.monotonic()
+        self.tty = sys.stdout.isatty()
+        self.shown_at = -float("inf")
+
+    def line(self) -> str:
+        count = {s: sum(v == s for v in self.state.values()) for s in ("done", "running", "queued", "failed")}
+        total = sum(job.epochs or 0 for job in self.jobs)
+        done_epochs = sum(min(self.rows[job.name], job.epochs or 0) for job in self.jobs)
+        left = sum(max(0, (job.epochs or 0) - self.rows[job.name]) for job in self.jobs
+                   if self.state[job.name] in ("running", "queued"))
+        gained = sum(max(0, self.rows[n] - self.start_rows[n]) for n in self.rows)  # epochs run since the start
+        elapsed = time.monotonic() - self.start
+        eta = duration(left * elapsed / gained) if gained and left else "0 min" if not left else "after the first epoch"
+        return (f"{time.strftime('%H:%M')} | {count['done']}/{len(self.jobs)} done, {count['running']} running, "
+                f"{count['queued']} queued, {count['failed']} failed | epochs {done_epochs}/{total} | ETA {eta}")
+
+    def show(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now - self.shown_at >= (TTY_STATUS_SECONDS if self.tty else FILE_STATUS_SECONDS):
+            print(f"\r\033[K{self.line()}" if self.tty else self.line(), end="" if self.tty else "\n", flush=True)
+            self.shown_at = now
+
+    def say(self, text: str) -> None:
+        """An event (a job finished or failed), on its own lines."""
+        print(("\r\033[K" if self.tty else "") + text, flush=True)
+        if self.tty:
+            self.show(force=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("jobs", help="jobs file: one '<log> <mhrl.py flags>' a line")
+    parser.add_argument("--address", default=None,
+                        help="Ray cluster to run on (host:port, ray://host:port, 'local' for a new local instance); "
+                             "default: $RAY_ADDRESS, else a local instance")
+    parser.add_argument("--runs-dir", default=None,
+                        help="checkpoints, outputs and the mhrl.py snapshot [~/mhrl-runs/<jobs file name>]")
+    parser.add_argument("--commit", action="store_true", help="git-commit each log as soon as its job succeeds")
+    parser.add_argument("--retries", type=int, default=1, help="further tries of a failed job [1]")
+    parser.add_argument("--dashboard", action="store_true",
+                        help="start a local instance with Ray's dashboard (off: it costs a few seconds and some CPU)")
+    args = parser.parse_args(argv)
+
+    jobs = read_jobs(args.jobs)
+    logs_dir = os.path.dirname(os.path.abspath(args.jobs))
+    runs_dir = os.path.abspath(os.path.expanduser(
+        args.runs_dir or os.path.join("~", "mhrl-runs", os.path.splitext(os.path.basename(args.jobs))[0])))
+    with open(os.path.join(ROOT, "mhrl.py")) as file:
+        source = file.read()  # the snapshot: every job of this batch runs this text
+
+    log_path = {job.name: os.path.join(logs_dir, job.log) for job in jobs}
+    texts = {job.name: read_text(log_path[job.name]) for job in jobs}
+    status = Status(jobs, {job.name: log_rows(texts[job.name]) for job in jobs})
+    todo = [job for job in jobs if not finished(job, texts[job.name])]
+    for job in jobs:
+        if job not in todo:
+            status.state[job.name] = "done"
+    print(f"{args.jobs}: {len(jobs)} jobs, {len(jobs) - len(todo)} already finished; runs in {runs_dir}", flush=True)
+    if not todo:
+        return 0
+
+    address = args.address or os.environ.get("RAY_ADDRESS", "")
+    # include_dashboard only matters when ray.init starts a local instance; Ray Client takes no such option.
+    ray.init(address=args.address, **({} if address.startswith("ray://") else {"include_dashboard": args.dashboard}))
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # kill PID: stop as on Ctrl-C
+    print(f"Ray: {int(ray.cluster_resources().get('CPU', 0))} CPUs, so as many runs at a time", flush=True)
+    source_ref = ray.put(source)
+    attempts = {job.name: 1 for job in todo}
+    by_generator, host = {}, {}
+    for job in todo:
+        by_generator[run_job.remote(source_ref, job, runs_dir)] = job
+    failures = 0
+    try:
+        while by_generator:
+            status.show()
+            ready, _ = ray.wait(list(by_generator), num_returns=1,
+                                timeout=TTY_STATUS_SECONDS if status.tty else FILE_STATUS_SECONDS)
+            for generator in ready:
+                job = by_generator[generator]
+                try:
+                    event = ray.get(next(generator))
+                except StopIteration:
+                    event = ("exit", -1, ["(the task ended without a result)"], None)
+                except Exception as error:  # the task or its worker died
+                    event = ("exit", -1, str(error).splitlines()[-TAIL_LINES:], None)
+                if event[0] == "started":
+                    status.state[job.name], host[job.name] = "running", event[1]
+                    continue
+                text = event[1] if event[0] == "log" else event[3]
+                if text:
+                    write_atomically(log_path[job.name], text)
+                    status.rows[job.name] = log_rows(text)
+                if event[0] == "log":
+                    continue
+                del by_generator[generator]
+                code, tail = event[1], event[2]
+                if code == 0:
+                    status.state[job.name] = "done"
+                    rows = status.rows[job.name]
+                    status.say(f"done: {job.log} ({rows} epoch{'s' * (rows != 1)} in its log)")
+                    if args.commit:
+                        trouble = commit(log_path[job.name], f"results: {job.log} (exit 0)")
+                        if trouble:
+                            status.say(f"  not committed: {trouble}")
+                    continue
+                where = f"{host.get(job.name, '?')}:{os.path.join(runs_dir, job.name + '.out')}"
+                retry = attempts[job.name] <= args.retries
+                status.say(f"FAILED: {job.log} (exit {code}, try {attempts[job.name]} of {args.retries + 1}"
+                           f"{'; trying again' if retry else ''}); last lines of {where}:\n"
+                           + "\n".join(f"    {line}" for line in tail))
+                if retry:
+                    attempts[job.name] += 1
+                    status.state[job.name] = "queued"
+                    by_generator[run_job.remote(source_ref, job, runs_dir)] = job
+                else:
+                    status.state[job.name] = "failed"
+                    failures += 1
+        status.show(force=True)
+        if status.tty:
+            print()
+    except KeyboardInterrupt:
+        status.say("interrupted: the running jobs stop; their checkpoints let the next start resume them")
+        return 130
+    finally:
+        ray.shutdown()
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

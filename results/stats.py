@@ -1,0 +1,306 @@
+"""The numbers of results/README.md, from the committed CSV logs, with rliable (Agarwal et al., 2021).
+
+    python results/stats.py                  # every table, per-seed detail and verdict of results/README.md
+    python results/stats.py --last-epochs 1  # the same with each run's final evaluation alone
+
+Score of a run: its mean success rate over its last LAST_EPOCHS evaluations (the last epochs every
+seed of the method reached). Aggregate over seeds: the interquartile mean (rliable's
+`aggregate_iqm`), with a 95% stratified-bootstrap interval over seeds (rliable's
+`get_interval_estimates`, percentile method); and, for a pair of methods, the probability of
+improvement P(X > Y) with its own 95% interval (`probability_of_improvement`).
+
+Verdicts: the rule stated in results/README.md ("The verdict rule"), implemented by `verdict`.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import glob
+import os
+import shlex
+import warnings
+
+import numpy as np
+import scipy.stats
+
+from rliable import library as rly
+from rliable import metrics
+
+RESULTS = os.path.dirname(os.path.abspath(__file__))
+LAST_EPOCHS = 3     # 3 evaluations of 20 episodes each: 60 episodes per run instead of 20
+REPS = 2000         # bootstrap resamples; with 3 seeds the 95% interval of the IQM is [worst, best] seed anyway
+SEED = 0            # of the bootstrap resampling, so that every number here is reproducible
+TOLERANCE = 1e-9    # equal scores (means of multiples of 1/20) may differ in the last float bit
+
+# Zero-action success rates (shared/reference-implementation.md: FetchPush over 200 episodes).
+CHANCE = {"FetchPush-v4": 0.055, "PointMaze_Medium_Diverse_GR-v3": 0.0}
+
+# Method folder -> name in tables and legends, in the order they are shown.
+LABELS = {
+    "flat": "Flat",
+    "flat_capable": "Flat, capable worker",
+    "flat_mrn": "Flat, MRN critic",
+    "flat_concat": "Flat, concat critic",
+    "hier_reg0": "Hierarchy (λ=0)",
+    "hier_reg1": "Hierarchy + Reg. (λ=1)",
+    "hier_quadrants_reg0": "Hierarchy, 4 quadrant workers (λ=0)",
+    "hier_quadrants_reg1": "Hierarchy + Reg., 4 quadrant workers (λ=1)",
+    "hier_mrn_reg1": "Hierarchy + Reg., MRN critic",
+    "hier_concat_reg1": "Hierarchy + Reg., concat critic",
+    "hops1": "Hierarchy + Reg., N=1 hop",
+    "hops2": "Hierarchy + Reg., N=2 hops",
+    "hops4": "Hierarchy + Reg., N=4 hops",
+}
+TITLES = {
+    "exp1_pointmaze_small": "Exp. 1: PointMaze Medium, small worker (8 units)",
+    "exp1_fetchpush_small": "Exp. 1: FetchPush, small worker (8 units)",
+    "exp2_pointmaze_quadrants": "Exp. 2: PointMaze Medium, quadrant ensemble",
+    "exp3_pointmaze_concat": "Exp. 3: PointMaze Medium, capable worker, MRN vs concat critic",
+    "exp4_pointmaze_hops": "Exp. 4: PointMaze Medium, small worker, hops N",
+    "exp5_pointmaze_capable": "Exp. 5: PointMaze Medium, capable worker",
+}
+
+
+# --- Logs ----------------------------------------------------------------------------------------
+def read_log(path: str) -> dict[str, np.ndarray]:
+    """One CSV log of mhrl.py: column -> array over epochs (text columns stay text)."""
+    with open(path) as file:
+        rows = list(csv.DictReader(file))
+    columns = {}
+    for key in rows[0] if rows else []:
+        try:
+            columns[key] = np.array([float(r[key]) for r in rows])
+        except ValueError:
+            columns[key] = np.array([r[key] for r in rows])
+    return columns
+
+
+def method_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
+    """Experiment folder -> {method: [log of each seed]}, methods in LABELS order."""
+    methods = [d for d in os.listdir(folder) if glob.glob(os.path.join(folder, d, "seed*.csv"))]
+    methods.sort(key=lambda m: (list(LABELS).index(m) if m in LABELS else len(LABELS), m))
+    logs = {m: [read_log(p) for p in sorted(glob.glob(os.path.join(folder, m, "seed*.csv")))] for m in methods}
+    return {m: [log for log in runs if log] for m, runs in logs.items() if any(runs)}
+
+
+def label(method: str) -> str:
+    return LABELS.get(method, method)
+
+
+def job_flags(folder: str) -> list[str]:
+    """The mhrl.py flags of an experiment's first run, read from the jobs files (which name every
+    committed log; real paths, because exp 3-5 link some method folders to the runs of exp 1-2)."""
+    methods = {os.path.realpath(os.path.join(folder, m)) for m in os.listdir(folder)}
+    for jobs in sorted(glob.glob(os.path.join(RESULTS, "jobs*.txt"))):
+        for line in open(jobs):
+            words = shlex.split(line, comments=True)
+            if words and os.path.realpath(os.path.join(RESULTS, os.path.dirname(words[0]))) in methods:
+                return words[1:]
+    raise ValueError(f"no jobs file names a log under {folder}")
+
+
+def flag(folder: str, name: str) -> str:
+    flags = job_flags(folder)
+    return flags[flags.index(name) + 1]
+
+
+def env_of(folder: str) -> str:
+    return flag(folder, "--env")
+
+
+# --- Scores and intervals ------------------------------------------------------------------------
+def common_length(runs: list[dict[str, np.ndarray]]) -> int:
+    return min(len(run["success_rate"]) for run in runs)
+
+
+def final_scores(runs: list[dict[str, np.ndarray]], column: str = "success_rate") -> np.ndarray:
+    """Per run: mean of `column` over the last LAST_EPOCHS epochs every run reached. (runs,)"""
+    length = common_length(runs)
+    return np.array([run[column][max(0, length - LAST_EPOCHS):length].mean() for run in runs])
+
+
+def early_scores(runs: list[dict[str, np.ndarray]]) -> np.ndarray:
+    """Per run: mean success over the first half of the epochs (only for claims about early learning)."""
+    half = common_length(runs) // 2
+    return np.array([run["success_rate"][:half].mean() for run in runs])
+
+
+def planner_excess(runs: list[dict[str, np.ndarray]]) -> np.ndarray:
+    """Per run: worker_loss - planner_loss (about J - Q of the direct path, Eq. 9) over the last epochs."""
+    return final_scores(runs, "worker_loss") - final_scores(runs, "planner_loss")
+
+
+SCORES = {"final": final_scores, "early": early_scores, "excess": planner_excess}
+
+
+def bootstrap(score_dict: dict, func, random_state: np.random.RandomState | None = None):
+    """rliable's get_interval_estimates (95%, percentile method) with REPS resamples."""
+    with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch takes with a FutureWarning
+        warnings.simplefilter("ignore", FutureWarning)
+        return rly.get_interval_estimates(score_dict, func, reps=REPS, random_state=random_state)
+
+
+def iqm_interval(scores: np.ndarray) -> tuple[float, float, float]:
+    """IQM over runs of one score per run, and its 95% stratified-bootstrap interval: (iqm, low, high)."""
+    point, interval = bootstrap({"x": scores.reshape(-1, 1)},  # (runs, 1 task)
+                                lambda s: np.array([metrics.aggregate_iqm(s)]), np.random.RandomState(SEED))
+    return float(point["x"][0]), float(interval["x"][0, 0]), float(interval["x"][1, 0])
+
+
+def iqm_curve(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-epoch IQM over runs of curves (runs, epochs) and its 95% bootstrap band: (iqm, low, high)."""
+    def iqm_per_epoch(s):  # s: (runs, 1 task, epochs); the same trimmed mean as aggregate_iqm, per epoch
+        return scipy.stats.trim_mean(s.reshape(-1, s.shape[-1]), proportiontocut=0.25, axis=0)
+    point, interval = bootstrap({"x": curves[:, None, :]}, iqm_per_epoch, np.random.RandomState(SEED))
+    return point["x"], interval["x"][0], interval["x"][1]
+
+
+def improvement_probability(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """P(X > Y) of rliable (Mann-Whitney over runs, ties count half) and its 95% interval: (p, low, high)."""
+    np.random.seed(SEED)  # rliable's independent bootstrap draws from numpy's global generator
+    point, interval = bootstrap({"x>y": [x.reshape(-1, 1), y.reshape(-1, 1)]},
+                                lambda a, b: np.array([metrics.probability_of_improvement(a, b)]))
+    return float(point["x>y"][0]), float(interval["x>y"][0, 0]), float(interval["x>y"][1, 0])
+
+
+def verdict(relation: str, x: tuple[float, float], y: tuple[float, float]) -> str:
+    """The one rule of results/README.md, on two 95% intervals (low, high) for a claim "X > Y" or "X = Y"."""
+    x_above, y_above = x[0] > y[1] + TOLERANCE, y[0] > x[1] + TOLERANCE
+    if relation == ">":
+        return "holds" if x_above else "does not hold" if y_above else "inconclusive"
+    if relation == "=":
+        return "does not hold" if x_above or y_above else "inconclusive"
+    raise ValueError(relation)
+
+
+# --- The paper's claims, each as comparisons of two methods on one score ---------------------------
+@dataclasses.dataclass
+class Comparison:
+    experiment: str   # folder under results/
+    x: str            # method folder, or "chance"
+    relation: str     # ">" or "="
+    y: str
+    score: str = "final"
+
+
+@dataclasses.dataclass
+class Claim:
+    text: str
+    comparisons: list[Comparison]
+
+
+CLAIMS = [
+    Claim("With a resource-constrained worker, the flat baseline consistently underperforms both "
+          "hierarchical variants (Sec. 5.3.1, Fig. 3)",
+          [Comparison(e, h, ">", "flat") for e in ["exp1_pointmaze_small", "exp1_fetchpush_small"]
+           for h in ["hier_reg0", "hier_reg1"]]),
+    Claim("... and the hierarchical variants learn effectively (Sec. 5.3.1): above chance",
+          [Comparison(e, h, ">", "chance") for e in ["exp1_pointmaze_small", "exp1_fetchpush_small"]
+           for h in ["hier_reg0", "hier_reg1"]]),
+    Claim("Trajectory regularisation tends to help the hierarchy, most noticeably on PointMaze (Sec. 5.3.1)",
+          [Comparison(e, "hier_reg1", ">", "hier_reg0") for e in ["exp1_pointmaze_small", "exp1_fetchpush_small"]]),
+    Claim("Four small quadrant workers without regularisation reach a final success comparable to one "
+          "capable flat worker (Sec. 5.4, Fig. 5)",
+          [Comparison("exp2_pointmaze_quadrants", "hier_quadrants_reg0", "=", "flat_capable")]),
+    Claim("With regularisation the quadrant ensemble learns fastest and reaches the highest success (Sec. 5.4)",
+          [Comparison("exp2_pointmaze_quadrants", "hier_quadrants_reg1", ">", y, score)
+           for score in ["early", "final"] for y in ["flat_capable", "hier_quadrants_reg0"]]),
+    Claim("With the concat critic of Eq. (10) the flat baseline still learns (App. F, Fig. 13)",
+          [Comparison("exp3_pointmaze_concat", "flat_concat", ">", "chance")]),
+    Claim("... less well than with MRN (App. F)",
+          [Comparison("exp3_pointmaze_concat", "flat_mrn", ">", "flat_concat")]),
+    Claim("... while the hierarchy with the concat critic collapses to near-zero success (App. F)",
+          [Comparison("exp3_pointmaze_concat", "hier_mrn_reg1", ">", "hier_concat_reg1")]),
+    Claim("Without MRN the planner exploits a critic with no triangle inequality: its J exceeds the direct Q "
+          "(App. F's explanation, Eq. 9)",
+          [Comparison("exp3_pointmaze_concat", "hier_concat_reg1", ">", "hier_mrn_reg1", "excess")]),
+    Claim("The number of hops makes no significant difference on PointMaze (App. A.3, Fig. 8)",
+          [Comparison("exp4_pointmaze_hops", n, "=", "hops2") for n in ["hops1", "hops4"]]),
+    Claim("With a capable worker the hierarchy stays competitive with the flat agent (Sec. 5.3.2, Fig. 4)",
+          [Comparison("exp5_pointmaze_capable", "hier_reg1", "=", "flat_capable")]),
+    Claim("On PointMaze with a capable worker the hierarchy improves faster early (Sec. 5.3.2)",
+          [Comparison("exp5_pointmaze_capable", "hier_reg1", ">", "flat_capable", "early")]),
+    Claim("... and Hierarchy + Regularisation does best (Sec. 5.3.2)",
+          [Comparison("exp5_pointmaze_capable", "hier_reg1", ">", "flat_capable")]),
+]
+
+
+def side(experiment: str, method: str, score: str) -> tuple[str, np.ndarray | None, tuple[float, float, float]]:
+    """(name, per-run scores or None for chance, (iqm, low, high)) of one side of a comparison."""
+    folder = os.path.join(RESULTS, experiment)
+    if method == "chance":
+        level = CHANCE[env_of(folder)]
+        return f"chance ({level:g})", None, (level, level, level)
+    scores = SCORES[score](method_logs(folder)[method])
+    return label(method), scores, iqm_interval(scores)
+
+
+def fmt(point: float, low: float, high: float) -> str:
+    return f"{point:.3f} [{low:.3f}, {high:.3f}]"
+
+
+def claims_table() -> list[str]:
+    lines = ["| claim (paper) | comparison (score) | X: IQM [95% CI] | Y: IQM [95% CI] | P(X > Y) [95% CI] | verdict |",
+             "|---|---|---|---|---|---|"]
+    for claim in CLAIMS:
+        for i, c in enumerate(claim.comparisons):
+            x_name, x_scores, x = side(c.experiment, c.x, c.score)
+            y_name, y_scores, y = side(c.experiment, c.y, c.score)
+            p = fmt(*improvement_probability(x_scores, y_scores)) if y_scores is not None else "—"
+            env = "FetchPush" if "fetchpush" in c.experiment else "PointMaze"
+            lines.append(f"| {claim.text if i == 0 else '〃'} | {env}: {x_name} {c.relation} {y_name} ({c.score}) | "
+                         f"{fmt(*x)} | {fmt(*y)} | {p} | **{verdict(c.relation, x[1:], y[1:])}** |")
+    return lines
+
+
+# --- Per-experiment tables and per-seed details --------------------------------------------------
+def experiment_table(folder: str) -> list[str]:
+    lines = [f"| method | seeds | env steps | updates | wall minutes per run | final success per seed "
+             f"(last {LAST_EPOCHS} epochs) | IQM [95% CI] |", "|---|---|---|---|---|---|---|"]
+    for method, runs in method_logs(folder).items():
+        length = common_length(runs)
+        scores = final_scores(runs)
+        minutes = np.mean([run["wall_seconds"][length - 1] for run in runs]) / 60
+        lines.append(f"| {label(method)} (`{method}`) | {len(runs)} | {int(runs[0]['env_steps'][length - 1]):,} | "
+                     f"{int(runs[0]['updates'][length - 1]):,} | {minutes:.1f} | "
+                     f"{', '.join(f'{s:.3f}' for s in scores)} | {fmt(*iqm_interval(scores))} |")
+    return lines
+
+
+def experiment_details(folder: str) -> list[str]:
+    """Per seed: first epoch with any success, evaluations with any success, and the planner's excess."""
+    lines = []
+    for method, runs in method_logs(folder).items():
+        first = [str(int(np.argmax(run["success_rate"] > 0)) + 1) if (run["success_rate"] > 0).any() else "none"
+                 for run in runs]
+        any_success = [str(int((run["success_rate"] > 0).sum())) for run in runs]
+        text = (f"- {label(method)}: first epoch with any success {', '.join(first)}; "
+                f"epochs with any success {', '.join(any_success)} of {common_length(runs)}")
+        if "planner_loss" in runs[0] and np.isfinite(runs[0]["planner_loss"]).all():
+            excess = ", ".join(f"{e:+.3f}" for e in planner_excess(runs))
+            planner = ", ".join(f"{v:.2f}" for v in final_scores(runs, "planner_loss"))
+            text += f"; worker_loss − planner_loss over the last {LAST_EPOCHS} epochs {excess} (planner_loss {planner})"
+        lines.append(text)
+    return lines
+
+
+def main() -> None:
+    global LAST_EPOCHS
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--last-epochs", type=int, default=LAST_EPOCHS,
+                        help=f"epochs at the end of each run that its final score averages [{LAST_EPOCHS}]")
+    LAST_EPOCHS = parser.parse_args().last_epochs
+    for folder in sorted(glob.glob(os.path.join(RESULTS, "exp*_*"))):
+        if not os.path.isdir(folder):
+            continue
+        name = os.path.basename(folder)
+        print(f"## {TITLES.get(name, name)} ({name}, {env_of(folder)}, chance {CHANCE[env_of(folder)]:g})\n")
+        print("\n".join(experiment_table(folder)) + "\n")
+        print("\n".join(experiment_details(folder)) + "\n")
+    print(f"## The claims (bootstrap: {REPS} resamples, seed {SEED})\n")
+    print("\n".join(claims_table()))
+
+
+if __name__ == "__main__":
+    main()

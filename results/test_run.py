@@ -1,0 +1,76 @@
+"""results/run.py end to end on a local Ray instance, with tiny runs (well under a minute on two cores).
+
+One test, because each runner start brings up Ray (several seconds): a first batch of two jobs, then a
+second batch that resumes one of them for one more epoch, skips the other one (finished), and meets
+a job with a bad flag, which must be reported with its last line of output and tried exactly twice.
+"""
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+
+RUNNER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "run.py")
+TINY = ("--env PointMaze_Medium_Diverse_GR-v3 --cycles 1 --episodes 2 --updates 1 --batch-size 8 "
+        "--eval-episodes 2 --hidden 16 --vector sync --seed 0")
+
+
+def run_batch(jobs_file: str, runs_dir: str) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    return subprocess.run([sys.executable, RUNNER, jobs_file, "--runs-dir", runs_dir, "--address", "local"],
+                          capture_output=True, text=True, env=env, timeout=240)
+
+
+def epochs_in(log: str) -> list[int]:
+    with open(log) as file:
+        return [int(row["epoch"]) for row in csv.DictReader(file)]
+
+
+def still_running(marker: str) -> list[str]:
+    """Command lines of live processes that mention marker (our temporary folder)."""
+    found = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as file:
+                command = file.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if marker in command and pid != str(os.getpid()):
+            found.append(command)
+    return found
+
+
+def test_runner_runs_resumes_skips_finished_jobs_and_retries_a_failed_one_once(tmp_path):
+    runs = str(tmp_path / "runs")
+    first = tmp_path / "first.txt"
+    first.write_text(f"# two tiny runs\nhier/seed0.csv {TINY} --epochs 1\n"
+                     f"flat/seed0.csv {TINY} --agent flat --epochs 1\n")
+    done = run_batch(str(first), runs)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert epochs_in(tmp_path / "hier/seed0.csv") == [1]  # beside the jobs file, one row per epoch
+    assert epochs_in(tmp_path / "flat/seed0.csv") == [1]
+    assert os.path.exists(os.path.join(runs, "hier-seed0.pt")) and os.path.exists(os.path.join(runs, "flat-seed0.pt"))
+
+    flat_files = [tmp_path / "flat/seed0.csv", *(os.path.join(runs, "flat-seed0" + ext) for ext in (".pt", ".out"))]
+    untouched = [os.stat(path).st_mtime_ns for path in flat_files]
+    second = tmp_path / "second.txt"
+    second.write_text(f"hier/seed0.csv {TINY} --epochs 2\nflat/seed0.csv {TINY} --agent flat --epochs 1\n"
+                      f"bad/seed0.csv {TINY} --epochs 1 --no-such-flag\n")
+    done = run_batch(str(second), runs)
+    out = done.stdout
+    assert done.returncode == 1, out + done.stderr  # a job failed for good
+    assert "3 jobs, 1 already finished" in out
+    # The finished job was not run again; the other one continued from its checkpoint.
+    assert [os.stat(path).st_mtime_ns for path in flat_files] == untouched
+    assert epochs_in(tmp_path / "hier/seed0.csv") == [1, 2]
+    assert " --resume " in open(os.path.join(runs, "hier-seed0.out")).readline()
+    # The bad job: reported with its last line of output, tried once more, then given up.
+    reports = [line for line in out.splitlines() if line.startswith("FAILED: bad/seed0.csv")]
+    assert len(reports) == 2, out
+    assert "try 1 of 2; trying again" in reports[0] and "try 2 of 2)" in reports[1]
+    assert out.count("mhrl.py: error: unrecognized arguments: --no-such-flag") == 2, out
+    assert not os.path.exists(tmp_path / "bad/seed0.csv")
+    assert "0 queued, 1 failed" in out.splitlines()[-1]
+    # Nothing of ours is left running: no training run, no Ray worker started from this folder.
+    assert still_running(str(tmp_path)) == []
