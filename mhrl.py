@@ -21,10 +21,13 @@ from __future__ import annotations
 import contextlib
 import copy
 import csv
+import ctypes
 import dataclasses
+import fcntl
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import time
 import warnings
@@ -91,14 +94,19 @@ class Settings:
     threads: int = setting(0, "torch threads (0: every core this process may use; use 1 per run when running two)")
     minutes: float = setting(0.0, "stop at the first epoch end after this many minutes of training in this "
                              "invocation, checkpoint and log written (0: no limit; --resume trains on)")
-    precision: str = setting("auto", "matrix products in fp32, or in bf16 (Linear layers only; heads, distances, losses, "
-                             "optimiser state stay fp32); auto: bf16 where the CPU has AMX-BF16, else fp32",
+    precision: str = setting("auto", "matrix products in fp32, or in bf16 (hidden Linear layers only; heads, distances, "
+                             "losses, optimiser state stay fp32); auto: fp32 until results/precision_ab shows bf16 "
+                             "learns as fp32 does, then bf16 where the CPU has AMX-BF16",
                              ["auto", "fp32", "bf16"])
     vector: str = setting("auto", "vector env: sync (in this process), shards (a process per core), async "
                           "(Gymnasium's, a process per env); auto: shards when an env step costs > 0.3 ms",
                           ["auto", "sync", "shards", "async"])
-    log: str = setting("", "CSV file that gets one row per epoch")
-    save: str = setting("", "checkpoint rewritten atomically after every epoch")
+    log: str = setting("", "CSV file that gets one row per epoch (a fresh run refuses one that holds rows; "
+                       "a resume continues its run's own log)")
+    save: str = setting("", "checkpoint rewritten atomically after every epoch (a fresh run refuses an existing "
+                        "one; a resume saves to the checkpoint it resumes)")
+    overwrite: bool = setting(False, "let this run replace a --log or --save that holds another run's rows or "
+                              "checkpoint (never one that a running run holds)")
     eval: str = setting("", "evaluate this checkpoint, print its success rate and exit")
     resume: str = setting("", "continue the run saved in this checkpoint")
     benchmark: str = setting("", "comma-separated env ids: time one epoch of each at these settings and print "
@@ -119,13 +127,23 @@ class TrainingDiverged(Exception):
     """A loss became NaN or infinite."""
 
 
+class RunFailed(Exception):
+    """The run cannot go on (a file cannot be written, an env process died): one line, exit code 1."""
+
+
 def check_settings(s: Settings) -> None:
+    for f in dataclasses.fields(s):  # settings from a checkpoint or from code, too, not just the command line
+        value, flag = getattr(s, f.name), "--" + f.name.replace("_", "-")
+        if f.metadata["choices"] and value not in f.metadata["choices"]:
+            raise UsageError(f"{flag} must be one of {', '.join(f.metadata['choices'])}, got {value!r}")
+        if isinstance(value, float) and not math.isfinite(value):  # nan passes every < and > test below
+            raise UsageError(f"{flag} must be a finite number, got {value}")
     positive = ["epochs", "cycles", "episodes", "batch_size", "buffer_size", "hidden", "metric_dim",
                 "asym_heads", "small_hidden", "capable_hidden", "capable_layers", "hops"]
     for name in positive:
         if getattr(s, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(s, name)}")
-    for name in ["updates", "eval_episodes", "threads"]:
+    for name in ["updates", "eval_episodes", "threads", "minutes"]:
         if getattr(s, name) < 0:
             raise UsageError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(s, name)}")
     if s.hops > 16:
@@ -241,27 +259,44 @@ def make_vector_env(info: EnvInfo, num_envs: int, mode: str):
     mode = resolve_vector_mode(info, num_envs, mode)
     if mode == "shards":
         return ShardedVectorEnv(info.env_id, num_envs, min(num_envs, available_cores()))
-    makers = [lambda: gym.make(info.env_id) for _ in range(num_envs)]
+    main_process = os.getpid()
+
+    def make_env():
+        if os.getpid() != main_process:  # in an AsyncVectorEnv worker (not the probe env it makes here)
+            quiet_child_process()
+        return gym.make(info.env_id)
+
     if mode == "sync":
-        return gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    return gym.vector.AsyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED,
-                                     max_concurrency=available_cores())
+        return gym.vector.SyncVectorEnv([make_env] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    with signals_deferred():
+        return gym.vector.AsyncVectorEnv([make_env] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+                                         max_concurrency=available_cores())
 
 
-def _run_shard(pipe, env_id: str, num_envs: int) -> None:
-    """A worker process of ShardedVectorEnv: a SyncVectorEnv of its share of the envs."""
+def _run_shard(pipe, main_ends: list, env_id: str, num_envs: int) -> None:
+    """A worker process of ShardedVectorEnv: a SyncVectorEnv of its share of the envs. It closes the
+    main process's ends of the pipes it inherited, so that its own pipe ends (EOFError) as soon as
+    the main process has gone, and it leaves quietly then."""
+    quiet_child_process()
+    for connection in main_ends:
+        connection.close()
     gym = import_gymnasium()
     envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(num_envs)],
                                     autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    while True:
-        command, data = pipe.recv()
-        if command == "close":
-            envs.close()
-            return
-        try:
-            pipe.send(envs.reset(seed=data) if command == "reset" else envs.step(data))
-        except Exception as error:  # noqa: BLE001 - raised again in the main process
-            pipe.send(error)
+    try:
+        while True:
+            command, data = pipe.recv()
+            if command == "close":
+                return
+            try:
+                reply = envs.reset(seed=data) if command == "reset" else envs.step(data)
+            except Exception as error:  # noqa: BLE001 - raised again in the main process
+                reply = error
+            pipe.send(reply)
+    except (EOFError, OSError):  # the main process has gone: nobody to answer
+        return
+    finally:
+        envs.close()
 
 
 class ShardedVectorEnv:
@@ -275,13 +310,15 @@ class ShardedVectorEnv:
         self.num_envs = num_envs
         self.sizes = [len(part) for part in np.array_split(np.arange(num_envs), shards)]
         self.pipes, self.processes = [], []
-        for size in self.sizes:
-            here, there = context.Pipe()
-            process = context.Process(target=_run_shard, args=(there, env_id, size), daemon=True)
-            process.start()
-            there.close()
-            self.pipes.append(here)
-            self.processes.append(process)
+        with signals_deferred():  # no Ctrl-C reaches a shard before it has set itself to ignore it
+            for size in self.sizes:
+                here, there = context.Pipe()
+                process = context.Process(target=_run_shard, args=(there, [here, *self.pipes], env_id, size),
+                                          daemon=True)
+                process.start()
+                there.close()
+                self.pipes.append(here)
+                self.processes.append(process)
 
     def _gather(self, replies: list) -> list:
         """Concatenate the shards' replies field by field (dicts key by key)."""
@@ -292,9 +329,17 @@ class ShardedVectorEnv:
         return [join([reply[i] for reply in replies]) for i in range(len(replies[0]))]
 
     def _call(self, command: str, per_shard: list) -> list:
-        for pipe, data in zip(self.pipes, per_shard):
-            pipe.send((command, data))
-        replies = [pipe.recv() for pipe in self.pipes]
+        for index, (pipe, data) in enumerate(zip(self.pipes, per_shard)):
+            try:
+                pipe.send((command, data))
+            except OSError:
+                self._shard_died(index)
+        replies = []
+        for index, pipe in enumerate(self.pipes):
+            try:
+                replies.append(pipe.recv())
+            except (EOFError, OSError):
+                self._shard_died(index)
         for reply in replies:
             if isinstance(reply, Exception):
                 raise reply
@@ -310,11 +355,31 @@ class ShardedVectorEnv:
     def step(self, actions: np.ndarray):
         return tuple(self._call("step", self._split(actions)))
 
+    def _shard_died(self, index: int):
+        process = self.processes[index]
+        process.join(timeout=1)
+        code = process.exitcode
+        if code is None:
+            how = "closed its pipe"
+        elif code < 0:
+            how = f"was killed by {signal.Signals(-code).name if -code in signal.valid_signals() else -code}"
+        else:
+            how = f"exited with code {code}"
+        raise RunFailed(f"env process {process.pid} (shard {index + 1} of {len(self.processes)} of the vector env) "
+                        f"{how}")
+
     def close(self) -> None:
-        for pipe, process in zip(self.pipes, self.processes):
+        """Stop the shards: each gets 'close', then (after an interrupt, with a reply still unread) finds
+        its pipe closed; one that is still there after 5 s is killed."""
+        for pipe in self.pipes:
             with contextlib.suppress(OSError):
                 pipe.send(("close", None))
+            pipe.close()
+        for process in self.processes:
             process.join(timeout=5)
+            if process.is_alive():
+                process.kill()
+                process.join()
 
 
 class Normaliser:
@@ -846,6 +911,7 @@ class Trainer:
         self.s = s = dataclasses.replace(s, precision=resolve_precision(s.precision))
         self.env, self.info = probe_env(s.env)
         if s.worker == "quadrants" and not self.info.has_quadrants:
+            self.env.close()
             raise UsageError(f"--worker quadrants routes by the sign of the (x, y) position of a maze; "
                              f"'{s.env}' is not a maze env (try PointMaze_Medium_Diverse_GR-v3)")
         torch.manual_seed(s.seed)
@@ -919,8 +985,10 @@ class Trainer:
                            f"update {update_seconds:.1f}, eval {eval_seconds:.1f})")
             if save_path:
                 save_checkpoint(self, save_path)
-            if log_path:  # after the checkpoint, which holds every row: a resume rewrites the log from it
-                append_csv(log_path, row)
+            if log_path:  # after the checkpoint, which holds every row: a resume rewrites the log from it.
+                # The whole log, by rename: never half written, and a column added since an old checkpoint
+                # (a resume with a newer mhrl.py) gets its own header entry instead of misaligning the rows.
+                write_csv(log_path, self.log_rows)
             if progress.out_of_time():
                 break
         progress.close()
@@ -948,9 +1016,10 @@ class Trainer:
         self.eval_envs = self.eval_envs or make_eval_envs(self.info, self.s, self.envs)
 
     def close(self) -> None:
-        # The evaluation envs may be the collection envs themselves: close each object once.
-        for envs in {id(e): e for e in (self.envs, self.eval_envs) if e is not None}.values():
-            envs.close()
+        # The evaluation envs may be the collection envs themselves: close each object once. The
+        # probe env (self.env) too; its compute_reward, used by reward_fn, needs no open env.
+        for envs in {id(e): e for e in (self.envs, self.eval_envs, self.env) if e is not None}.values():
+            close_quietly(envs)
 
     # --- Resumable state ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -1022,11 +1091,17 @@ def cpu_has_amx_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
         return False
 
 
+# Whether `auto` may pick bf16 on an AMX CPU: only once the A/B of results/precision_ab.py (3 seeds per
+# precision on FetchPush and on PointMaze) shows that bf16 learns as fp32 does. results/README.md,
+# "Precision", says where that study stands; until it is complete, auto means fp32 everywhere.
+AUTO_PICKS_BF16 = False
+
+
 def resolve_precision(precision: str) -> str:
-    """auto: bf16 where the CPU has AMX-BF16 (results/ shows it learns as fp32 does), else fp32."""
+    """auto: bf16 where the CPU has AMX-BF16 and AUTO_PICKS_BF16 (the evidence is in), else fp32."""
     if precision != "auto":
         return precision
-    return "bf16" if cpu_has_amx_bf16() else "fp32"
+    return "bf16" if AUTO_PICKS_BF16 and cpu_has_amx_bf16() else "fp32"
 
 
 # ==================================================================================================
@@ -1154,13 +1229,29 @@ class Progress:
 # ==================================================================================================
 # Plumbing: checkpoints, CSV log, command line.
 # ==================================================================================================
+def describe(error: BaseException) -> str:
+    """An exception as one short line."""
+    text = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
+
+
 def save_checkpoint(trainer: Trainer, path: str) -> None:
-    """Write to a temporary file, then rename: a run killed mid-write keeps the previous checkpoint."""
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
+    """Write to a temporary file, then rename: a run killed mid-write keeps the previous checkpoint,
+    and a write that fails (a full disk) leaves the previous checkpoint and no temporary file."""
     temporary = f"{path}.tmp{os.getpid()}"
-    torch.save(trainer.state_dict(), temporary)
-    os.replace(temporary, path)
+    try:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(temporary, "wb") as f:
+            torch.save(trainer.state_dict(), f)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before the rename makes it the checkpoint
+        os.replace(temporary, path)
+    except BaseException as error:  # Ctrl-C in the middle, too
+        with contextlib.suppress(OSError):
+            os.remove(temporary)
+        if isinstance(error, Exception):
+            raise RunFailed(f"cannot write checkpoint '{path}' ({describe(error)})") from error
+        raise
 
 
 def load_checkpoint(path: str) -> dict:
@@ -1175,48 +1266,312 @@ def load_checkpoint(path: str) -> dict:
     if state.get("version") != CHECKPOINT_VERSION:
         raise UsageError(f"'{path}' is an mhrl checkpoint of version {state.get('version')}; "
                          f"this mhrl.py reads version {CHECKPOINT_VERSION}")
-    return state
+    missing = [part for part in ("settings", "agent", "training") if not isinstance(state.get(part), dict)]
+    if missing:
+        raise UsageError(f"checkpoint '{path}' has no {missing[0]} part: it is damaged")
+    try:
+        settings_from_checkpoint(state)
+    except UsageError as error:
+        raise UsageError(f"checkpoint '{path}' holds invalid settings: {error}") from None
+    return state  # its tensors are checked against the networks they are loaded into, by `restore`
+
+
+def has_type(value, type_name: str) -> bool:
+    """Whether a value read from a checkpoint fits a Settings field of this (annotation) type."""
+    if type_name == "bool" or isinstance(value, bool):
+        return type_name == "bool" and isinstance(value, bool)
+    if type_name == "Optional[float]" and value is None:
+        return True
+    return isinstance(value, {"int": int, "str": str}.get(type_name, (int, float)))
 
 
 def settings_from_checkpoint(state: dict) -> Settings:
-    names = {f.name for f in dataclasses.fields(Settings)}
-    return Settings(**{k: v for k, v in state["settings"].items() if k in names})
+    """The settings a checkpoint was saved with, checked as the command line's are. Names this
+    mhrl.py does not know are ignored; settings an older checkpoint lacks take their defaults."""
+    fields = {f.name: f for f in dataclasses.fields(Settings)}
+    values = {k: v for k, v in state["settings"].items() if k in fields}
+    for name, value in values.items():
+        if not has_type(value, str(fields[name].type)):
+            raise UsageError(f"--{name.replace('_', '-')} is {value!r}, not of type {fields[name].type}")
+    settings = Settings(**values)
+    check_settings(settings)
+    return settings
+
+
+def mismatch(saved, expected, where: str = "") -> Optional[str]:
+    """Where a state read from a checkpoint differs in kind from `expected`, a state of the same
+    parts and shapes (the replay buffer's arrays may hold any number of episodes): a part missing, a
+    tensor of another shape or dtype, a counter that is not a number. None if nowhere."""
+    if isinstance(expected, dict):
+        if not isinstance(saved, dict):
+            return f"{where} is not a dictionary"
+        for key, value in expected.items():
+            inner = f"{where}.{key}" if where else str(key)
+            if key not in saved:
+                return f"{inner} is missing"
+            found = mismatch(saved[key], value, inner)
+            if found:
+                return found
+    elif isinstance(expected, torch.Tensor):
+        episodes = where.startswith("training.buffer.data.")  # (episodes, T or T + 1, size)
+        shape = (lambda t: tuple(t.shape[1:])) if episodes else (lambda t: tuple(t.shape))
+        if not isinstance(saved, torch.Tensor) or saved.dtype != expected.dtype or saved.ndim != expected.ndim \
+                or shape(saved) != shape(expected):
+            found = f"{tuple(saved.shape)} {saved.dtype}" if isinstance(saved, torch.Tensor) else type(saved).__name__
+            wanted = ("any",) * episodes + shape(expected)
+            return f"{where} is {found}, expected ({', '.join(map(str, wanted))}) {expected.dtype}"
+    elif isinstance(expected, (int, float)) and not isinstance(expected, bool):
+        if isinstance(saved, bool) or not isinstance(saved, (int, float)):
+            return f"{where} is {saved!r}, not a number"
+    return None
+
+
+def restore(trainer: Trainer, state: dict, path: str, training: bool = True) -> None:
+    """Load a checkpoint into a trainer built from its settings: networks and normalisers, and for a
+    resume (training=True) also optimisers, buffer, counters, log rows and random states. A part
+    that is missing or does not fit the settings is a UsageError naming it."""
+    expected = {"agent": trainer.agent.state_dict(with_training_state=training),
+                "training": trainer.state_dict()["training"] if training else {"epoch": 0}}
+    problem = mismatch(state, expected)
+    rows = state["training"].get("log_rows")
+    if problem is None and training and not (isinstance(rows, list) and all(isinstance(r, dict) for r in rows)):
+        problem = "training.log_rows is not a list of rows"
+    if problem:
+        raise UsageError(f"checkpoint '{path}' does not fit its own settings: {problem}")
+    try:
+        if training:
+            trainer.load_state_dict(state)
+        else:
+            trainer.agent.load_state_dict(state["agent"])
+    except Exception as error:  # noqa: BLE001 - whatever a damaged file makes torch or numpy raise
+        raise UsageError(f"checkpoint '{path}' cannot be loaded: {describe(error)}") from None
 
 
 def write_csv(path: str, rows: list[dict]) -> None:
+    """The whole log at once (empty for a new run; a resumed run's rows), by rename: never half written."""
     temporary = f"{path}.tmp{os.getpid()}"
-    with open(temporary, "w", newline="") as f:
-        if rows:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-    os.replace(temporary, path)
+    try:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(temporary, "w", newline="") as f:
+            if rows:
+                writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))
+                writer.writeheader()
+                writer.writerows(rows)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(temporary, path)
+    except BaseException as error:
+        with contextlib.suppress(OSError):
+            os.remove(temporary)
+        if isinstance(error, OSError):
+            raise RunFailed(f"cannot write log '{path}' ({describe(error)})") from error
+        raise
 
 
-def append_csv(path: str, row: dict) -> None:
-    new = not os.path.exists(path) or os.path.getsize(path) == 0
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
-        f.flush()
-        os.fsync(f.fileno())
+# --- A run's files are its own (README, Checkpoints) ----------------------------------------------
+def same_file(a: str, b: str) -> bool:
+    try:
+        return bool(a and b) and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def log_holds_rows_of(path: str, rows: list[dict]) -> bool:
+    """Whether the CSV at path is empty or absent, or holds the first rows of `rows`, as the log of
+    the run whose checkpoint holds them does (a row is logged just after its checkpoint is written)."""
+    if not os.path.exists(path) or os.path.getsize(path) == 0:
+        return True
+    try:
+        with open(path, newline="") as f:
+            logged = list(csv.DictReader(f))
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return False
+    expected = [{k: "" if v is None else str(v) for k, v in row.items()} for row in rows]  # as csv writes them
+    return len(logged) <= len(expected) and logged == expected[:len(logged)]
+
+
+def hold_lock(path: str, flag: str, held: contextlib.ExitStack) -> None:
+    """Hold an exclusive flock on PATH.lock until `held` closes, so that no two runs write one file.
+    The kernel drops the lock when its process ends, however it ends; a lock file left by a killed
+    run is free to take. Creating it also proves the folder writable. On a file system without
+    flock (some network ones) the run goes on unlocked."""
+    lock_path = path + ".lock"
+    while True:
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as error:
+            raise UsageError(f"{flag} '{path}' cannot be written: {error.strerror} ({lock_path})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise UsageError(f"{flag} '{path}' is in use by another mhrl run (pid {holder}); "
+                             "wait for it to end, or choose another file") from None
+        except OSError:
+            os.close(fd)
+            return
+        with contextlib.suppress(OSError):
+            if os.stat(lock_path).st_ino == os.fstat(fd).st_ino:
+                break
+        os.close(fd)  # its last holder removed the file between our open and our lock: lock the new one
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+
+    def release():
+        with contextlib.suppress(OSError):
+            os.remove(lock_path)  # while still locked: a run that opened it meanwhile retries (above)
+        os.close(fd)
+    held.callback(release)
+
+
+def claim_run_files(s: Settings, state: Optional[dict], held: contextlib.ExitStack) -> Settings:
+    """Check and lock --save and --log before anything is built. Each must be a writable file and
+    not another run's: a fresh run takes only files that are absent or empty; a resume also takes
+    the checkpoint it resumes and a log that holds its rows. --overwrite lifts the second rule, never
+    the lock. Returns the settings with both paths made absolute, as the checkpoint records them."""
+    paths = {}
+    for flag, path in (("--save", s.save), ("--log", s.log)):
+        if not path:
+            continue
+        path = os.path.abspath(path)
+        if os.path.isdir(path):
+            raise UsageError(f"{flag} '{path}' is a folder; give a file name")
+        if path in paths.values():
+            raise UsageError(f"--log and --save are the same file '{path}'")
+        folder = os.path.dirname(path)
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as error:
+            why = "it is a file" if isinstance(error, FileExistsError) else error.strerror
+            raise UsageError(f"{flag} '{path}': cannot create its folder '{folder}' ({why})") from None
+        hold_lock(path, flag, held)
+        paths[flag] = path
+    save, log = paths.get("--save", ""), paths.get("--log", "")
+    if s.overwrite:
+        return dataclasses.replace(s, save=save, log=log)
+    if save and os.path.exists(save) and os.path.getsize(save) and not (state and same_file(save, s.resume)):
+        raise UsageError(f"--save '{save}' already exists (another run's checkpoint?); choose another file, "
+                         "resume it with --resume, or give --overwrite to replace it")
+    if log and not log_holds_rows_of(log, state["training"]["log_rows"] if state else []):
+        raise UsageError(f"--log '{log}' already holds rows of another run; choose another file, "
+                         "or give --overwrite to replace it")
+    return dataclasses.replace(s, save=save, log=log)
+
+
+# A resume may change these (README, --resume). The invocation's own ones come from the command line
+# (their defaults if not given), never from the checkpoint; the others keep the run's unless given.
+INVOCATION_SETTINGS = {"threads", "vector", "overwrite", "minutes"}
+RESUME_MAY_CHANGE = INVOCATION_SETTINGS | {"epochs", "log", "save", "resume", "precision"}
+
+
+def resumed_settings(asked: Settings, given: set[str], state: dict) -> Settings:
+    """The settings of the run a checkpoint holds, with what this resume changes. It saves to the
+    checkpoint it resumes unless given --save. It continues the run's log only if that checkpoint is
+    the one its run saves to: a copy's run may have gone on, so a copy needs --log (or --overwrite)."""
+    saved = settings_from_checkpoint(state)
+    clash = sorted(n for n in given - RESUME_MAY_CHANGE if getattr(asked, n) != getattr(saved, n))
+    if clash:
+        may = ", ".join("--" + n.replace("_", "-") for n in sorted(RESUME_MAY_CHANGE - {"resume"}))
+        raise UsageError(f"--{clash[0].replace('_', '-')} differs from the run being resumed; "
+                         f"a resumed run keeps its settings (only {may} may change)")
+    if "log" in given or not saved.log or same_file(asked.resume, saved.save) or asked.overwrite:
+        log = asked.log if "log" in given else saved.log
+    else:
+        raise UsageError(f"'{asked.resume}' is not the checkpoint its run saves to ('{saved.save}'), so the "
+                         f"run's log '{saved.log}' may have gone on without it: give this resume a --log of its "
+                         "own, or --overwrite to rewrite that one from the checkpoint")
+    return dataclasses.replace(saved, resume=asked.resume, log=log, save=asked.save if "save" in given else asked.resume,
+                               epochs=asked.epochs if "epochs" in given else saved.epochs,
+                               precision=asked.precision if "precision" in given else saved.precision,
+                               **{n: getattr(asked, n) for n in INVOCATION_SETTINGS})
+
+
+# --- Processes: interrupts, env workers -----------------------------------------------------------
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, as batch systems and Ray stop a job: handled as Ctrl-C is, exit code 143."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def stop_on_sigterm() -> Callable[[], None]:
+    """Let SIGTERM stop main as Ctrl-C does (envs closed, env processes ended, one line). Returns the
+    function that puts the previous handler back. Only the main thread may set handlers: elsewhere
+    SIGTERM keeps its default."""
+    try:
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    except ValueError:
+        return lambda: None
+    return lambda: signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """Hold SIGINT and SIGTERM back while env worker processes are forked: a worker starts with them
+    blocked and unblocks them in quiet_child_process; this process gets them when the block ends."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def quiet_child_process() -> None:
+    """First thing in every env worker process (ShardedVectorEnv's, AsyncVectorEnv's). Ctrl-C reaches
+    the terminal's whole process group, but only the main process acts on it: it stops and closes
+    its workers, which would otherwise each print a KeyboardInterrupt traceback. SIGTERM ends a
+    worker at once and quietly (the default, not the handler inherited from main). On Linux a worker
+    is also killed when the main process dies, even by SIGKILL (prctl PR_SET_PDEATHSIG); elsewhere
+    ShardedVectorEnv's workers exit when their pipe closes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))  # 1 = PR_SET_PDEATHSIG
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
+def close_quietly(envs) -> None:
+    """Close an env or a vector env whatever state an interrupt left it in: a worker may be mid-step
+    or gone (EOFError). An AsyncVectorEnv interrupted inside step_wait, some replies read and some
+    not, hangs or mixes replies up in a graceful close; so its workers, which hold nothing worth
+    saving, are ended with SIGTERM (terminate=True). Workers that will not close are killed."""
+    gym = import_gymnasium()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            if isinstance(envs, gym.vector.AsyncVectorEnv):
+                envs.close(terminate=True)
+            else:
+                envs.close()
+        except Exception:  # noqa: BLE001
+            for process in getattr(envs, "processes", []):
+                if process.is_alive():
+                    process.kill()
+            envs.closed = True  # gymnasium's flag: its __del__ would try (and fail) to close again
 
 
 METAVARS = {"env": "ID", "log": "PATH", "save": "PATH", "eval": "PATH", "resume": "PATH", "benchmark": "IDS"}
 
 
 def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
-    """Settings from the command line, and the names of the flags given explicitly."""
+    """Settings from the command line, and the names of the flags on it, whatever their values (a
+    resume keeps its run's settings except those given, even when given at their default)."""
     import argparse
     parser = argparse.ArgumentParser(prog="mhrl.py", description=__doc__.split("\n\n")[0].replace("\n", " "),
                                      formatter_class=lambda prog: argparse.HelpFormatter(prog, max_help_position=38, width=200))
     for f in dataclasses.fields(Settings):
+        flag = "--" + f.name.replace("_", "-")
+        default = "" if f.default in ("", None) or f.default is False else f" [{f.default}]"
+        if str(f.type) == "bool":  # a switch: --overwrite, not --overwrite true
+            parser.add_argument(flag, dest=f.name, action="store_true", default=argparse.SUPPRESS,
+                                help=f.metadata["help"] + default)
+            continue
         kind = {"int": int, "float": float, "str": str, "Optional[float]": float}[str(f.type)]
-        default = "" if f.default in ("", None) else f" [{f.default}]"
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=f.default,
+        # SUPPRESS: a flag not on the command line leaves no attribute, so the namespace is what was given.
+        parser.add_argument(flag, dest=f.name, type=kind, default=argparse.SUPPRESS,
                             choices=f.metadata["choices"], help=f.metadata["help"] + default,
                             metavar=METAVARS.get(f.name, "{" + ",".join(f.metadata["choices"] or []) + "}"
                                                  if f.metadata["choices"] else kind.__name__.upper()))
@@ -1225,9 +1580,8 @@ def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
         raise UsageError(message)
 
     parser.error = error  # one line, not argparse's usage dump
-    namespace = parser.parse_args(argv)
-    given = {name for name, value in vars(namespace).items() if value != Settings.__dataclass_fields__[name].default}
-    return Settings(**vars(namespace)), given
+    given = vars(parser.parse_args(argv))
+    return Settings(**given), set(given)
 
 
 def available_cores() -> int:
@@ -1239,38 +1593,34 @@ def update_threads(s: Settings) -> int:
 
 
 def main(argv: Optional[list[str]] = None) -> int:
+    restore_sigterm = stop_on_sigterm()
     try:
-        settings, given = parse_args(argv)
-        check_settings(settings)
-        torch.set_num_threads(update_threads(settings))
-        if settings.eval:
-            return evaluate_checkpoint(settings, given)
-        if settings.benchmark:
-            return benchmark(settings)
-        if settings.resume:
-            state = load_checkpoint(settings.resume)
-            saved = settings_from_checkpoint(state)
-            clash = sorted(n for n in given - {"epochs", "log", "save", "resume", "threads", "vector"}
-                           if getattr(settings, n) != getattr(saved, n))
-            if clash:
-                raise UsageError(f"--{clash[0].replace('_', '-')} differs from the run being resumed; "
-                                 "a resumed run keeps its settings (only --epochs, --log, --save, --threads may change)")
-            settings = dataclasses.replace(saved, resume=settings.resume, threads=settings.threads,
-                                           vector=settings.vector,
-                                           epochs=settings.epochs if "epochs" in given else saved.epochs,
-                                           log=settings.log if "log" in given else saved.log,
-                                           save=settings.save if "save" in given else (saved.save or settings.resume))
+        with contextlib.ExitStack() as held:  # the locks on the run's files, released however main ends
+            settings, given = parse_args(argv)
+            check_settings(settings)
+            torch.set_num_threads(update_threads(settings))
+            if settings.eval:
+                return evaluate_checkpoint(settings, given)
+            if settings.benchmark:
+                return benchmark(settings)
+            state = load_checkpoint(settings.resume) if settings.resume else None
+            if state is not None:
+                settings = resumed_settings(settings, given, state)
+            settings = claim_run_files(settings, state, held)
             trainer = Trainer(settings)
-            trainer.load_state_dict(state)
-            if settings.log:  # the log as of the checkpoint: drops a row written after it, if any
-                write_csv(settings.log, trainer.log_rows)
-        else:
-            trainer = Trainer(settings)
-        try:
-            trainer.train(settings.log, settings.save)
-        finally:
-            trainer.close()
-        return 0
+            try:
+                if state is not None:
+                    restore(trainer, state, settings.resume)
+                    if trainer.epoch >= settings.epochs:
+                        print(f"mhrl.py: '{settings.resume}' has trained {trainer.epoch} of its {settings.epochs} "
+                              "epochs: nothing to do (give --epochs N to train on)", file=sys.stderr)
+                        return 0
+                if settings.log:  # a new log, or the resumed run's rows as of its checkpoint
+                    write_csv(settings.log, trainer.log_rows)
+                trainer.train(settings.log, settings.save)
+            finally:
+                trainer.close()
+            return 0
     except UsageError as error:
         print(f"mhrl.py: error: {error}", file=sys.stderr)
         return 2
@@ -1278,19 +1628,26 @@ def main(argv: Optional[list[str]] = None) -> int:
         print(f"mhrl.py: training diverged: {error}; the log keeps every finished epoch. "
               "Try a smaller --lr or --reg.", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("mhrl.py: interrupted; the last checkpoint and log rows are intact", file=sys.stderr)
-        return 130
+    except RunFailed as error:
+        print(f"mhrl.py: error: {error}; the last checkpoint and log rows are intact", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as stop:
+        name = "SIGTERM" if isinstance(stop, Terminated) else "SIGINT"
+        print(f"mhrl.py: interrupted ({name}); the last checkpoint and log rows are intact", file=sys.stderr)
+        return 143 if isinstance(stop, Terminated) else 130
+    finally:
+        restore_sigterm()
 
 
 def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
     state = load_checkpoint(settings.eval)
     saved = settings_from_checkpoint(state)
     saved = dataclasses.replace(saved, eval_episodes=settings.eval_episodes, seed=settings.seed,
-                                episodes=settings.episodes if "episodes" in given else saved.episodes)
+                                episodes=settings.episodes if "episodes" in given else saved.episodes,
+                                vector=settings.vector if "vector" in given else saved.vector)
     trainer = Trainer(saved)
-    trainer.agent.load_state_dict(state["agent"])
     try:
+        restore(trainer, state, settings.eval, training=False)
         trainer.open_envs()
         success = evaluate(trainer.agent, trainer.eval_envs, trainer.info, saved.eval_episodes,
                            np.random.default_rng([saved.seed, 2]))
@@ -1316,26 +1673,34 @@ def count_update_flops(trainer: Trainer) -> float:
 
 
 def benchmark(settings: Settings) -> int:
-    """One epoch per env at the given settings; the figures are the CSV's timing columns."""
+    """One epoch per env at the given settings; the figures are the CSV's timing columns. With
+    --precision auto, each env is timed in fp32 and, where the CPU has AMX-BF16, in bf16 too."""
+    if settings.precision == "auto":  # both where bf16 is fast: the figures that AUTO_PICKS_BF16 weighs
+        precisions = ["fp32", "bf16"] if cpu_has_amx_bf16() else ["fp32"]
+    else:
+        precisions = [settings.precision]
     lines = []
     for env_id in settings.benchmark.split(","):
-        s = dataclasses.replace(settings, env=env_id.strip(), epochs=1, benchmark="", log="", save="")
-        trainer = Trainer(s)
-        try:
-            row = trainer.train()[-1]
-            gflop = count_update_flops(trainer) / 1e9
-        finally:
-            trainer.close()
-        lines.append(f"{s.env:34s} {row['epoch_seconds']:7.1f} {row['collect_seconds']:7.1f} "
-                     f"{row['update_seconds']:7.1f} {row['eval_seconds']:6.1f} "
-                     f"{row['env_steps'] / row['collect_seconds']:8.0f} {row['updates'] / row['update_seconds']:7.2f} "
-                     f"{gflop:6.2f} {gflop * row['updates'] / row['update_seconds']:7.1f}")
+        for precision in precisions:
+            s = dataclasses.replace(settings, env=env_id.strip(), epochs=1, benchmark="", log="", save="",
+                                    precision=precision)
+            trainer = Trainer(s)
+            try:
+                row = trainer.train()[-1]
+                gflop = count_update_flops(trainer) / 1e9
+            finally:
+                trainer.close()
+            lines.append(f"{s.env:34s} {precision:>5s} {row['epoch_seconds']:7.1f} {row['collect_seconds']:7.1f} "
+                         f"{row['update_seconds']:7.1f} {row['eval_seconds']:6.1f} "
+                         f"{row['env_steps'] / row['collect_seconds']:8.0f} "
+                         f"{row['updates'] / row['update_seconds']:7.2f} {1000 * row['update_seconds'] / row['updates']:7.1f} "
+                         f"{gflop:6.2f} {gflop * row['updates'] / row['update_seconds']:7.1f}")
     print(f"\nbenchmark: --agent {settings.agent} --worker {settings.worker} --hops {settings.hops} "
           f"--reg {settings.lam:g} --batch-size {settings.batch_size}, {settings.cycles} cycles x {settings.episodes} "
           f"episodes x {settings.updates} updates, {settings.eval_episodes} eval episodes, "
-          f"{update_threads(settings)} torch threads")
-    print(f"{'env':34s} {'epoch s':>7s} {'collect':>7s} {'update':>7s} {'eval':>6s} {'steps/s':>8s} "
-          f"{'upd/s':>7s} {'GFLOP/u':>6s} {'GFLOPS':>7s}")
+          f"{update_threads(settings)} torch threads" + ("" if cpu_has_amx_bf16() else "; no AMX-BF16 here: fp32 only"))
+    print(f"{'env':34s} {'prec':>5s} {'epoch s':>7s} {'collect':>7s} {'update':>7s} {'eval':>6s} {'steps/s':>8s} "
+          f"{'upd/s':>7s} {'ms/upd':>7s} {'GFLOP/u':>6s} {'GFLOPS':>7s}")
     print("\n".join(lines))
     return 0
 

@@ -4,8 +4,15 @@ Run from this directory with `pytest`. The suite is sized for two shared CPU cor
 everywhere except where a default size is the point of the test.
 """
 import csv
+import dataclasses
+import math
 import os
 import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -231,6 +238,8 @@ def test_her_relabels_with_later_achieved_goals_of_the_same_episode_and_env_rewa
     np.testing.assert_array_equal(batch["state"][:, :2], np.stack([episode, t], 1))
     np.testing.assert_array_equal(batch["next_state"][:, :2], np.stack([episode, t + 1], 1))
     np.testing.assert_allclose(batch["action"][:, :2] * 1000, np.stack([episode, t], 1), atol=1e-3)
+    # Every stored episode and every time step t in 0..T-1 is drawn.
+    assert set(np.unique(episode)) == set(range(n)) and set(np.unique(t)) == set(range(T))
     relabelled = goal[:, 1] > -50
     assert abs(relabelled.mean() - 0.8) < 0.03
     # Relabelled goals: an achieved goal of the same episode, from a later step t' in t+1..T.
@@ -240,6 +249,8 @@ def test_her_relabels_with_later_achieved_goals_of_the_same_episode_and_env_rewa
     t_relabelled = t[relabelled]
     assert (future_t >= t_relabelled + 1).all() and (future_t <= T).all()
     assert (future_t == T).any() and (future_t == t_relabelled + 1).any()  # both ends are drawn
+    for step in range(T):  # and from every t, every t' in t+1..T (T included, not only from t = T-1)
+        assert set(np.unique(future_t[t_relabelled == step])) == set(range(step + 1, T + 1)), f"t = {step}"
     np.testing.assert_array_equal(goal[relabelled, 2:], 0.0)
     # The others keep the episode's own goal at t.
     np.testing.assert_array_equal(goal[~relabelled, 1], -100.0 - t[~relabelled])
@@ -266,6 +277,10 @@ def test_triplets_are_ordered_time_steps_of_one_episode_with_its_achieved_goals(
     assert ((0 <= i) & (i < j) & (j < k) & (k <= T - 1)).all()
     np.testing.assert_array_equal(triplets["span"], (k - i).astype(np.float32))
     assert set(np.unique(k - i)) == set(range(2, T))  # every span in {2, ..., T-1}
+    # Every episode; for a span L every start i in [0, T - L) and every j - i in 1..L-1 is drawn.
+    assert set(np.unique(e)) == set(range(n))
+    assert set(np.unique(i[k - i == 40])) == set(range(T - 40))
+    assert set(np.unique(j[k - i == 5] - i[k - i == 5])) == {1, 2, 3, 4}
     np.testing.assert_array_equal(triplets["goal_j"], np.stack([e, j], 1).astype(np.float32))
     np.testing.assert_array_equal(triplets["goal_k"], np.stack([e, k], 1).astype(np.float32))
     np.testing.assert_array_equal(triplets["state_i"][:, :2], np.stack([e, i], 1))
@@ -460,6 +475,429 @@ def test_one_hop_action_selection_is_algorithm_2():
 
 
 # --------------------------------------------------------------------------------------------------
+# 8b. One line of maths, one test
+# --------------------------------------------------------------------------------------------------
+# Each test below pins one piece of the method's maths to a value computed independently here: by
+# hand on tiny inputs, or written out from the equation with the networks' parts (e1, e2, phi, h,
+# f), never through the function under test; the worker, planner and decoder modules and the
+# normalisers are called as they are, each being checked on its own here or above. The update tests
+# run one Agent.update and compare each optimiser step's gradient with the gradient of the loss
+# written out from its equation, on the networks as they were just before that step. The settings
+# avoid values that would hide a wrong line: lambda = 0.37 and action penalty 0.3 (not 1), gamma =
+# 0.8 (so the TD clamp at -1/(1-gamma) = -5 binds on some rows), fitted normalisers (not identity),
+# and target nets that differ from the online ones.
+def hand_distance(critic, z_a, z_b):
+    """d(z_a, z_b) from the critic's parts: Sec. 3.4 for MRN, Eq. (10) for the concat critic."""
+    if isinstance(critic, mhrl.MRNCritic):
+        d_sym = ((critic.phi(z_a) - critic.phi(z_b)) ** 2).sum(-1).sqrt()
+        d_asym = (critic.h(z_a) - critic.h(z_b)).clamp(min=0.0).max(-1).values
+        return d_sym + d_asym
+    return torch.nn.functional.softplus(critic.f(torch.cat([z_a, z_b], -1))).squeeze(-1)
+
+
+def hand_q(critic, state, action, goal):
+    """Q(s, a, g) = -d(e1([s, a]), e2([s, g]))."""
+    return -hand_distance(critic, critic.e1(torch.cat([state, action], -1)), critic.e2(torch.cat([state, goal], -1)))
+
+
+def hand_eq_8(critic, worker, planner, decoder, state, goal, quadrant, hops, first_context=None):
+    """J of Eq. (8), written from App. A: z_w^(0) = e2(s, g); hop i: z_w^(i) = pi_hl(z1, z_w^(i-1)), its
+    context z1 = e1(s, pi_ll(s, aim)) with aim = g at the first hop and D(z_w^(i-1)) after;
+    J = sum_i Q(z_w^(i), z_w^(i-1)) + Q(z1', z_w^(N)), z1' = e1(s, pi_ll(s, D(z_w^(N))))."""
+    z_previous = critic.e2(torch.cat([state, goal], -1))
+    z1 = first_context
+    if z1 is None:
+        z1 = critic.e1(torch.cat([state, worker(state, goal, quadrant)], -1))
+    legs = []
+    for hop in range(hops):
+        z_next = planner(z1, z_previous)
+        legs.append(-hand_distance(critic, z_next, z_previous))
+        z1 = critic.e1(torch.cat([state, worker(state, decoder(z_next), quadrant)], -1))
+        z_previous = z_next
+    return sum(legs) - hand_distance(critic, z1, z_previous)
+
+
+def layer_types(net):
+    return [type(m).__name__ for m in net]
+
+
+def agent_twin(agent):
+    """A new Agent with a copy of the agent's networks and normalisers."""
+    twin = mhrl.Agent(agent.s, agent.info)
+    twin.load_state_dict(agent.state_dict(with_training_state=False))
+    return twin
+
+
+def prepared_agent(seed=0, info=None, **overrides):
+    """An Agent whose normalisers are fitted (not identity) and whose target nets differ from the
+    online ones, so that a test can tell which normaliser and which net a computation used."""
+    info = info or env_info(has_quadrants=True)
+    settings = dict(gamma=0.8, reg=0.37, action_penalty=0.3, batch_size=16)
+    settings.update(overrides)
+    torch.manual_seed(seed)
+    agent = mhrl.Agent(tiny_settings(**settings), info)
+    rng = np.random.default_rng(seed)
+    agent.state_norm.update(rng.normal(0.5, 2.0, (200, info.state_dim)))
+    agent.goal_norm.update(rng.normal(-0.3, 0.7, (200, info.goal_dim)))
+    with torch.no_grad():
+        for target in (agent.critic_target, agent.worker_target):
+            for p in target.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+    return agent
+
+
+def recorded_update(agent, batch, triplets):
+    """agent.update(batch, triplets), recording for each optimiser step: a twin of the agent as it was
+    just before the step, the loss, the gradient the step left on each of its network's parameters, and
+    the critic's gradient after the step."""
+    steps, original_step = {}, agent._step
+
+    def gradients(module):
+        return [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in module.parameters()]
+
+    def recording_step(name, loss):
+        twin = agent_twin(agent)
+        original_step(name, loss)
+        steps[name] = (twin, loss.detach().clone(), gradients(getattr(agent, name)), gradients(agent.critic))
+
+    agent._step = recording_step
+    try:
+        agent.update(batch, triplets)
+    finally:
+        del agent._step
+    return steps
+
+
+def assert_gradient_of(loss, module, recorded, what):
+    """The recorded gradient equals d loss / d (module's parameters), as one vector, to 1e-4 relative."""
+    expected = torch.cat([g.flatten() for g in torch.autograd.grad(loss, list(module.parameters()),
+                                                                   allow_unused=True, materialize_grads=True)])
+    got = torch.cat([g.flatten() for g in recorded])
+    error = (got - expected).norm().item()
+    assert expected.norm().item() > 0, f"{what}: zero expected gradient, the test would be vacuous"
+    assert error <= 1e-4 * expected.norm().item() + 1e-7, \
+        f"{what}: gradient differs by {error:.3g} (norm {expected.norm().item():.3g})"
+
+
+def inputs_of(agent, batch):
+    """The normalised minibatch as Agent.update should see it (normalisers checked on their own below)."""
+    return (agent.state_norm(batch["state"]), agent.state_norm(batch["next_state"]), agent.goal_norm(batch["goal"]),
+            torch.from_numpy(batch["action"]), torch.from_numpy(batch["reward"]))
+
+
+def quadrants_of(agent, raw_state):
+    return torch.from_numpy(mhrl.quadrant_of(raw_state)) if agent.s.worker == "quadrants" else None
+
+
+# --- Networks --------------------------------------------------------------------------------------
+def test_every_network_has_the_layer_pattern_and_sizes_of_the_authors_runs():
+    """Hidden layers are Linear -> LayerNorm -> ReLU; e1, e2 and the planner end with LayerNorm + ReLU
+    (non-negative latents in one space); phi, h, the decoder and the worker end with a Linear layer."""
+    block = ["Linear", "LayerNorm", "ReLU"]
+    assert layer_types(mhrl.mlp([3, 4, 5])) == block + ["Linear"]
+    assert layer_types(mhrl.mlp([3, 4, 5, 6], end_with_layer_norm_relu=True)) == block * 3
+    S, G, A = 6, 3, 2
+    agent = mhrl.Agent(tiny_settings(), env_info(S, G, A))
+    critic, H = agent.critic, agent.s.hidden
+    for net, n_in in [(critic.e1, S + A), (critic.e2, S + G), (agent.planner.net, 2 * H)]:
+        assert layer_types(net) == block * 2 and net[0].in_features == n_in and net[-3].out_features == H
+    for net, n_out in [(critic.phi, agent.s.metric_dim), (critic.h, agent.s.asym_heads), (agent.decoder.net, G),
+                       (agent.worker.experts[0], A)]:
+        assert layer_types(net) == block + ["Linear"] and net[-1].out_features == n_out
+
+
+@pytest.mark.parametrize("kind", ["mrn", "concat"])
+def test_critic_q_is_minus_the_distance_from_e1_of_state_action_to_e2_of_state_goal(kind):
+    """Q(s, a, g) = -d(e1([s, a]), e2([s, g])) with d from Sec. 3.4 (MRN) or Eq. (10) (concat); Q < 0,
+    and the direction matters: d(z1, z2) != d(z2, z1) on these nets, so swapped arguments would show."""
+    critic = random_networks(0, critic=kind)[0]
+    state, action, goal = torch.randn(64, 6), torch.rand(64, 2) * 2 - 1, torch.randn(64, 3)
+    with torch.no_grad():
+        q = critic(state, action, goal)
+        torch.testing.assert_close(q, hand_q(critic, state, action, goal), rtol=1e-5, atol=1e-6)
+        z1, z2 = critic.e1(torch.cat([state, action], -1)), critic.e2(torch.cat([state, goal], -1))
+        torch.testing.assert_close(critic.latent_distance(z1, z2), hand_distance(critic, z1, z2), rtol=1e-5, atol=1e-6)
+        assert (hand_distance(critic, z2, z1) + q).abs().max() > 1e-3
+    assert (q < 0).all()
+
+
+def test_worker_is_tanh_of_an_mlp_on_state_then_goal():
+    """pi_ll(s, g) = tanh(MLP([s, g])), so actions lie in (-1, 1) in units of the max action."""
+    torch.manual_seed(0)
+    worker = mhrl.Worker(6, 3, 2, [8])
+    with torch.no_grad():
+        worker.experts[0][-1].weight.mul_(10.0)  # pre-activations beyond +-1, where tanh differs from a clip
+        state, goal = torch.randn(64, 6), torch.randn(64, 3)
+        pre_activation = worker.experts[0](torch.cat([state, goal], -1))
+        assert (pre_activation.abs() > 1.5).any()
+        torch.testing.assert_close(worker(state, goal), torch.tanh(pre_activation), rtol=0, atol=1e-6)
+
+
+# --- Losses, by hand ---------------------------------------------------------------------------------
+def test_td_target_is_reward_plus_gamma_next_q_clipped_to_the_return_range():
+    """y = clip(r + gamma Q', -1/(1-gamma), 0); with gamma = 0.5 the range is [-2, 0]."""
+    reward = torch.tensor([-1.0, 0.0, -1.0, 0.0, 0.0, -1.0])
+    next_q = torch.tensor([-0.4, -1.0, -3.0, -5.0, 1.0, 0.0])
+    expected = torch.tensor([-1.2, -0.5, -2.0, -2.0, 0.0, -1.0])  # -2.5, -2.5 clipped up; 0.5 clipped down
+    torch.testing.assert_close(mhrl.td_target(reward, next_q, 0.5), expected)
+
+
+def test_critic_worker_and_decoder_losses_match_hand_computation():
+    """Eq. (2): MSE + lambda L_Delta; Eq. (3): -mean Q + c mean(a^2); Eq. (4): mean squared error."""
+    q, target = torch.tensor([-1.0, -2.0]), torch.tensor([-1.5, -1.0])
+    # ((-1 + 1.5)^2 + (-2 + 1)^2) / 2 = 0.625, plus 0.25 * 2
+    assert mhrl.critic_loss(q, target, torch.tensor(2.0), 0.25).item() == pytest.approx(0.625 + 0.5)
+    q_policy, action = torch.tensor([-1.0, -3.0]), torch.tensor([[0.5, -1.0], [0.0, 0.5]])
+    # 2 + 0.3 * (0.25 + 1 + 0 + 0.25) / 4
+    assert mhrl.worker_loss(q_policy, action, 0.3).item() == pytest.approx(2.0 + 0.3 * 0.375)
+    decoded, goal = torch.tensor([[1.0, 2.0], [0.0, 0.0]]), torch.tensor([[0.0, 0.0], [1.0, -1.0]])
+    assert mhrl.decoder_loss(decoded, goal).item() == pytest.approx((1 + 4 + 1 + 1) / 4)
+
+
+def test_lambda_is_one_for_the_hierarchy_and_zero_for_the_flat_baseline_unless_given():
+    """The paper sets lambda = 1 for "Hierarchy + Regularization"; the flat MRN baseline has none; --reg wins."""
+    assert mhrl.Settings(agent="hier").lam == 1.0 and mhrl.Settings(agent="flat").lam == 0.0
+    assert mhrl.Settings(agent="hier", reg=0.25).lam == 0.25 and mhrl.Settings(agent="hier", reg=0.0).lam == 0.0
+
+
+# --- Normaliser ------------------------------------------------------------------------------------
+def test_normaliser_clips_raw_inputs_floors_the_std_and_clips_normalised_outputs():
+    """Statistics of raw values clipped to +-200, accumulated over batches; std floored at 0.01; the
+    output is clip((clip(x, +-200) - mean) / std, +-5). Checked by hand on three columns."""
+    norm = mhrl.Normaliser(3, std_floor=0.01, clip_raw=200.0, clip_normalised=5.0)
+    norm.update(np.array([[1.0, 5.0, 300.0]]))
+    norm.update(np.array([[3.0, 5.0, -300.0]]))  # two batches: running sums, not the last batch only
+    # column 0: mean 2, std 1; column 1: constant, std 0 -> floor 0.01; column 2: clipped to +-200, std 200
+    torch.testing.assert_close(norm.mean, torch.tensor([2.0, 5.0, 0.0]))
+    torch.testing.assert_close(norm.std, torch.tensor([1.0, 0.01, 200.0]))
+    out = norm(np.array([[4.0, 5.02, 1000.0], [12.0, 4.9, -50.0], [-1.0, 5.0, 0.0]], np.float32))
+    expected = torch.tensor([[2.0, 2.0, 1.0],  # 1000 is clipped to 200 before normalising
+                             [5.0, -5.0, -0.25],  # 10 and -10 are clipped to +-5 after
+                             [-3.0, 0.0, 0.0]])
+    torch.testing.assert_close(out, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_normaliser_statistics_come_from_her_relabelled_samples_of_the_stored_episodes():
+    """update_normalisers fits the goal normaliser on HER goals (relabelled with probability
+    relabel_prob = 0.8) and the state normaliser on the transitions' states s_t, t in 0..T-1."""
+    info = env_info(4, 2, 2, horizon=10)
+    agent = mhrl.Agent(tiny_settings(relabel_prob=0.8), info)
+    n, T = 400, 10
+    episodes = coded_episodes(n, T, 4, 2, 2, spacing=0.0)  # achieved goals (e, 0), states (e, t)
+    episodes["goal"][:] = 10.0  # desired goal 10 everywhere, achieved goal 0 in coordinate 1
+    agent.update_normalisers(episodes, np.random.default_rng(0), lambda achieved, goal: -np.ones(len(goal)))
+    # Goal coordinate 1 is 0 when relabelled, 10 when not: mean 10 * (1 - 0.8) = 2, std 10 * 0.4 = 4.
+    assert abs(agent.goal_norm.mean[1].item() - 2.0) < 0.3
+    assert abs(agent.goal_norm.std[1].item() - 4.0) < 0.3
+    # State coordinate 1 is t, uniform in 0..9: mean 4.5 (4.5 +- 0.05 here; s_{t+1} would give 5.5).
+    assert abs(agent.state_norm.mean[1].item() - 4.5) < 0.25
+
+
+# --- Eq. (8) and Algorithm 3 -------------------------------------------------------------------------
+@pytest.mark.parametrize("hops", [1, 2, 3])
+def test_planner_objective_is_eq_8_leg_by_leg(hops):
+    """planner_objective = sum_i Q(z_w^(i), z_w^(i-1)) + Q(z1', z_w^(N)), each hop's context aimed at
+    the previous waypoint (the final goal for the first), z1' aimed at the decoded last waypoint;
+    with a given first context, the first hop uses it."""
+    critic, worker, planner, decoder = random_networks(1)
+    state, goal = torch.randn(32, 6), torch.randn(32, 3)
+    with torch.no_grad():
+        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, None, hops)
+        torch.testing.assert_close(got, hand_eq_8(critic, worker, planner, decoder, state, goal, None, hops),
+                                   rtol=1e-5, atol=1e-5)
+        context = torch.randn(32, 32).relu()
+        z_goal = critic.encode_goal(state, goal)
+        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, None, hops, z_goal, context,
+                                     critic.heads(z_goal))
+        torch.testing.assert_close(got, hand_eq_8(critic, worker, planner, decoder, state, goal, None, hops, context),
+                                   rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("worker", ["small", "quadrants"])
+def test_two_hop_action_selection_is_algorithm_3_written_out(worker):
+    """Agent.act with N = 2 and no noise returns Algorithm 3's action, line by line: the first hop's
+    worker is aimed at the final goal (tutorial Sec. 8 item 1), the second hop's at the decoded first
+    waypoint, and the action at the decoded second waypoint, clamped to +-5 (Sec. 8 item 2)."""
+    info = env_info(6, 3, 2, has_quadrants=True)
+    agent = prepared_agent(1, info, hops=2, worker=worker)
+    with torch.no_grad():
+        agent.decoder.net[-1].weight.mul_(20.0)  # decoded goals beyond +-5 on some rows
+    rng = np.random.default_rng(1)
+    raw_state, raw_goal = rng.normal(0.5, 2.0, (200, 6)), rng.normal(-0.3, 0.7, (200, 3))
+    critic, pi_ll, pi_hl, decoder = agent.critic, agent.worker, agent.planner, agent.decoder
+    quadrant = quadrants_of(agent, raw_state)
+    with torch.no_grad():
+        s_t, g_final = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
+        z_w0 = critic.e2(torch.cat([s_t, g_final], -1))  # line 4
+        a_est = pi_ll(s_t, g_final, quadrant)  # hop 1, line 7
+        z_w1 = pi_hl(critic.e1(torch.cat([s_t, a_est], -1)), z_w0)  # lines 8-9
+        g_w1 = decoder(z_w1)  # hop 2, line 6
+        a_est = pi_ll(s_t, g_w1, quadrant)  # line 7
+        z_w2 = pi_hl(critic.e1(torch.cat([s_t, a_est], -1)), z_w1)  # lines 8-9
+        g_subgoal = decoder(z_w2)  # line 12
+        assert (g_subgoal.abs() > 5).any(1).float().mean() > 0.1
+        a_t = pi_ll(s_t, g_subgoal.clamp(-5.0, 5.0), quadrant)  # line 13
+    np.testing.assert_allclose(agent.act(raw_state, raw_goal), a_t.numpy(), rtol=0, atol=1e-6)
+    agent.hierarchical = False  # the flat baseline acts with pi_ll(s, g)
+    np.testing.assert_allclose(agent.act(raw_state, raw_goal), pi_ll(s_t, g_final, quadrant).detach().numpy(),
+                               rtol=0, atol=1e-6)
+
+
+# --- Exploration -----------------------------------------------------------------------------------
+def constant_action_agent(action, **overrides):
+    """A flat agent whose worker outputs the given action in every state."""
+    agent = mhrl.Agent(tiny_settings(agent="flat", **overrides), env_info(6, 3, len(action)))
+    with torch.no_grad():
+        agent.worker.experts[0][-1].weight.zero_()
+        agent.worker.experts[0][-1].bias.copy_(torch.atanh(torch.tensor(action)))
+    return agent
+
+
+def test_collection_noise_is_gaussian_of_scale_action_noise_clipped_to_the_unit_box():
+    """With random_action_prob = 0: a + action_noise * N(0, 1), clipped to [-1, 1]. Worker output 0
+    shows the scale and the shape, 0.9 and -0.9 show both clip ends (P(N > 0.5) = 0.3085)."""
+    agent = constant_action_agent([0.0, 0.9, -0.9], action_noise=0.2, random_action_prob=0.0)
+    states, goals = np.zeros((20000, 6), np.float32), np.zeros((20000, 3), np.float32)
+    np.testing.assert_allclose(agent.act(states, goals), np.tile([0.0, 0.9, -0.9], (20000, 1)), atol=1e-6)
+    action = agent.act(states, goals, np.random.default_rng(0))
+    noise = action[:, 0]
+    assert abs(noise.mean()) < 0.01 and abs(noise.std() - 0.2) < 0.006
+    assert abs((np.abs(noise) < 0.2).mean() - 0.6827) < 0.015  # Gaussian, not uniform (0.577 there)
+    assert action.max() == 1.0 and action.min() == -1.0
+    assert abs((action[:, 1] == 1.0).mean() - 0.3085) < 0.015
+    assert abs((action[:, 2] == -1.0).mean() - 0.3085) < 0.015
+    inside = action[:, 1] < 1.0
+    assert abs(action[inside, 1].mean() - (0.9 - 0.2 * 0.5092)) < 0.01  # E[0.9 + 0.2 N | N < 0.5]
+
+
+def test_random_actions_replace_whole_actions_with_probability_random_action_prob_uniformly():
+    """With action_noise = 0: each action is replaced, all coordinates at once, with probability
+    random_action_prob = 0.3, by one uniform on [-1, 1]^A."""
+    agent = constant_action_agent([0.9, -0.9, 0.0], action_noise=0.0, random_action_prob=0.3)
+    states, goals = np.zeros((20000, 6), np.float32), np.zeros((20000, 3), np.float32)
+    action = agent.act(states, goals, np.random.default_rng(0))
+    replaced = np.abs(action - np.array([0.9, -0.9, 0.0])) > 1e-6
+    np.testing.assert_array_equal(replaced.all(1), replaced.any(1))
+    assert abs(replaced[:, 0].mean() - 0.3) < 0.015
+    uniform = action[replaced[:, 0]]
+    assert abs(uniform.mean()) < 0.02 and abs(uniform.std() - (1 / 3) ** 0.5) < 0.01
+    assert uniform.min() < -0.99 and uniform.max() > 0.99
+    assert abs((uniform < 0).mean() - 0.5) < 0.02
+
+
+# --- One Agent.update against its equations -----------------------------------------------------------
+# (agent, worker, lambda, target scale): scale 1 puts some target values below the clip at -5, scale
+# 0.05 (the target critic's distances shrunk 20 times) puts them all in (-1, 0), near the clip's top.
+CRITIC_CASES = [("hier", "small", 0.37, 1.0), ("hier", "quadrants", 0.37, 1.0), ("flat", "small", 0.0, 1.0),
+                ("hier", "small", 0.37, 0.05)]
+
+
+@pytest.mark.parametrize("agent_kind, worker, lam, target_scale", CRITIC_CASES)
+def test_critic_step_descends_eq_2_with_target_nets_clipped_targets_and_lambda(agent_kind, worker, lam, target_scale):
+    """The critic's gradient is that of mean (Q - y)^2 + lambda L_Delta, written out: y = clip(r + gamma
+    Q_target(s', pi_target(s', g), g), -1/(1-gamma), 0) with both target nets; L_Delta = mean (Q(s_i, a_i,
+    g_j) + Q(s_j, a_j, g_k) - clip(Q_target(s_i, a_i, g_k)))^2 / span^2, g_j, g_k the triplet's achieved goals."""
+    info = env_info(has_quadrants=True)
+    agent = prepared_agent(0, info, agent=agent_kind, worker=worker, reg=lam)
+    with torch.no_grad():  # scaling the last layers of phi and h scales every target distance
+        for layer in (agent.critic_target.phi[-1], agent.critic_target.h[-1]):
+            layer.weight.mul_(target_scale)
+            layer.bias.mul_(target_scale)
+    batch, triplets = synthetic_batch(info, 16, 0)
+    triplets = triplets if lam > 0 else None
+    steps = recorded_update(agent, batch, triplets)
+    twin, loss, grads, _ = steps["critic"]
+    state, next_state, goal, action, reward = inputs_of(twin, batch)
+    low = -1.0 / (1.0 - twin.s.gamma)
+    with torch.no_grad():
+        next_action = twin.worker_target(next_state, goal, quadrants_of(twin, batch["next_state"]))
+        unclipped = reward + twin.s.gamma * hand_q(twin.critic_target, next_state, next_action, goal)
+        if target_scale == 1.0:
+            assert (unclipped < low).any() and (unclipped > low).any()  # the clamp binds on some rows only
+        y = unclipped.clamp(low, 0.0)
+    expected = ((hand_q(twin.critic, state, action, goal) - y) ** 2).mean()
+    if triplets is not None:
+        state_i, state_j = twin.state_norm(triplets["state_i"]), twin.state_norm(triplets["state_j"])
+        action_i, action_j = torch.from_numpy(triplets["action_i"]), torch.from_numpy(triplets["action_j"])
+        goal_j, goal_k = twin.goal_norm(triplets["goal_j"]), twin.goal_norm(triplets["goal_k"])
+        with torch.no_grad():
+            q_ik = hand_q(twin.critic_target, state_i, action_i, goal_k)
+            if target_scale == 1.0:
+                assert (q_ik < low).any() and (q_ik > low).any()
+            else:
+                assert (q_ik > -1.0).all()
+            q_ik = q_ik.clamp(low, 0.0)
+        residual = hand_q(twin.critic, state_i, action_i, goal_j) + hand_q(twin.critic, state_j, action_j, goal_k) - q_ik
+        expected = expected + lam * (residual ** 2 / torch.from_numpy(triplets["span"]) ** 2).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    assert_gradient_of(expected, twin.critic, grads, "critic")
+
+
+def test_decoder_step_regresses_the_normalised_goal_from_detached_e2():
+    """The decoder's gradient is that of mean (D(e2(s, g)) - g)^2 with g normalised and e2 (of the critic
+    as updated just before) detached; its loss sends no gradient into the critic."""
+    info = env_info()
+    agent = prepared_agent(0, info)
+    batch, triplets = synthetic_batch(info, 16, 1)
+    steps = recorded_update(agent, batch, triplets)
+    twin, loss, grads, critic_grads = steps["decoder"]
+    state, _, goal, _, _ = inputs_of(twin, batch)
+    with torch.no_grad():
+        z_goal = twin.critic.e2(torch.cat([state, goal], -1))
+    expected = ((twin.decoder(z_goal) - goal) ** 2).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    assert_gradient_of(expected, twin.decoder, grads, "decoder")
+    for before, after in zip(steps["critic"][3], critic_grads):  # the critic's gradient is still its own loss's
+        assert torch.equal(before, after)
+
+
+@pytest.mark.parametrize("hops", [1, 2, 3])
+def test_planner_step_ascends_eq_8_through_the_frozen_worker_and_decoder(hops):
+    """The planner's loss is -mean J with J of Eq. (8) (hand_eq_8) on the critic and decoder as updated
+    just before and the worker before its own update, the first context e1(s, pi_ll(s, g)); its gradient
+    reaches the planner through the later contexts' worker and decoder."""
+    info = env_info()
+    agent = prepared_agent(0, info, hops=hops)
+    batch, triplets = synthetic_batch(info, 16, 2)
+    steps = recorded_update(agent, batch, triplets)
+    twin, loss, grads, _ = steps["planner"]
+    state, _, goal, _, _ = inputs_of(twin, batch)
+    expected = -hand_eq_8(twin.critic, twin.worker, twin.planner, twin.decoder, state, goal, None, hops).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    assert_gradient_of(expected, twin.planner, grads, "planner")
+
+
+@pytest.mark.parametrize("agent_kind, worker", [("hier", "small"), ("hier", "quadrants"), ("flat", "small")])
+def test_worker_step_descends_eq_3_on_her_goals_plus_the_action_penalty(agent_kind, worker):
+    """The worker's gradient is that of -mean Q(s, pi_ll(s, g), g) + 0.3 mean pi_ll(s, g)^2 on the
+    minibatch's HER goals, with the critic as updated just before."""
+    info = env_info(has_quadrants=True)
+    agent = prepared_agent(0, info, agent=agent_kind, worker=worker, reg=0.37 if agent_kind == "hier" else 0.0)
+    batch, triplets = synthetic_batch(info, 16, 3)
+    steps = recorded_update(agent, batch, triplets if agent_kind == "hier" else None)
+    twin, loss, grads, _ = steps["worker"]
+    state, _, goal, _, _ = inputs_of(twin, batch)
+    policy_action = twin.worker(state, goal, quadrants_of(twin, batch["state"]))
+    expected = -hand_q(twin.critic, state, policy_action, goal).mean() + 0.3 * (policy_action ** 2).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    assert_gradient_of(expected, twin.worker, grads, "worker")
+
+
+def test_each_network_takes_one_adam_step_of_rate_lr_on_its_own_gradient():
+    """A first Adam step moves each parameter by lr * g / (|g| + 1e-8): the four optimisers are Adam
+    with the settings' learning rate, each stepping on the gradient its loss left."""
+    info = env_info()
+    agent = prepared_agent(0, info, lr=3e-3)
+    batch, triplets = synthetic_batch(info, 16, 4)
+    steps = recorded_update(agent, batch, triplets)
+    assert sorted(steps) == ["critic", "decoder", "planner", "worker"]
+    for name, (twin, _, grads, _) in steps.items():
+        for before, grad, after in zip(getattr(twin, name).parameters(), grads, getattr(agent, name).parameters()):
+            expected = before - 3e-3 * grad / (grad.abs() + 1e-8)
+            torch.testing.assert_close(after, expected, rtol=0, atol=1e-6, msg=lambda m, name=name: f"{name}: {m}")
+
+
+# --------------------------------------------------------------------------------------------------
 # 9. End to end through main(): log, checkpoint, --eval, --resume, seeding
 # --------------------------------------------------------------------------------------------------
 REQUIRED_COLUMNS = ["epoch", "env_steps", "updates", "success_rate", "critic_loss", "worker_loss", "planner_loss",
@@ -507,6 +945,54 @@ def test_main_logs_checkpoints_evaluates_and_resumes_exactly(tmp_path, capsys, e
     assert read_csv(tmp_path / "other_seed.csv")[0]["critic_loss"] != rows[0]["critic_loss"]
 
 
+# The smallest real run: FetchPush (50-step episodes), one cycle of two episodes and one update of 8
+# (about a second in this process, four in a fresh one). fp32: under bf16 a resumed run's planner
+# diagnostics (bound_gap, subgoal_to_*) were seen to differ from an uninterrupted run's in the third digit.
+MINI = ["--env", "FetchPush-v4", "--cycles", "1", "--episodes", "2", "--updates", "1", "--batch-size", "8",
+        "--eval-episodes", "2", "--hidden", "16", "--threads", "1", "--precision", "fp32"]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """(checkpoint, log) of a finished one-epoch run, for tests that read them or copy them."""
+    folder = tmp_path_factory.mktemp("finished_run")
+    checkpoint, log = folder / "run.pt", folder / "run.csv"
+    assert mhrl.main([*MINI, "--vector", "sync", "--epochs", "1", "--log", str(log), "--save", str(checkpoint)]) == 0
+    return checkpoint, log
+
+
+def test_a_flag_on_the_command_line_counts_as_given_even_at_its_default_value(tmp_path, capsys, monkeypatch,
+                                                                               finished_run):
+    """parse_args's `given` is exactly the flags on the command line, however spelt and whatever their
+    values: so `--resume run.pt --epochs 100` trains to epoch 100 though 100 is the default and the run
+    was started with --epochs 1, and `--eval run.pt --episodes 20` runs 20 envs side by side."""
+    _, given = mhrl.parse_args(["--resume", "x.pt", "--epochs", "100", "--episodes=20", "--eval-ep", "5",
+                                "--seed", "0"])
+    assert given == {"resume", "epochs", "episodes", "eval_episodes", "seed"}
+    assert mhrl.parse_args([])[1] == set()
+
+    asked = {}
+
+    def train(trainer, log_path="", save_path=""):
+        asked["epochs"] = trainer.s.epochs
+        return trainer.log_rows
+
+    def evaluate(agent, envs, *args, **kwargs):
+        asked["envs"] = envs.num_envs
+        return 0.0
+
+    monkeypatch.setattr(mhrl.Trainer, "train", train)
+    monkeypatch.setattr(mhrl, "evaluate", evaluate)
+    checkpoint, _ = finished_run
+    shutil.copy(checkpoint, tmp_path / "run.pt")
+    rc, _, err = run_main(capsys, ["--resume", str(tmp_path / "run.pt"), "--epochs", "100",
+                                   "--log", str(tmp_path / "run.csv")])
+    assert rc == 0 and asked["epochs"] == 100, err
+    rc, _, err = run_main(capsys, ["--eval", str(checkpoint), "--episodes", "20", "--eval-episodes", "2",
+                                   "--threads", "1"])
+    assert rc == 0 and asked["envs"] == 20, err
+
+
 # --------------------------------------------------------------------------------------------------
 # 10. Bad input: one line on stderr, exit code 2
 # --------------------------------------------------------------------------------------------------
@@ -532,6 +1018,8 @@ BAD_INPUTS = [
     (["--resume", "{tmp}/text.pt"], write_text, "cannot read checkpoint"),
     (["--env", "FetchPush-v4", "--worker", "quadrants"], None, "quadrants"),
 ]
+FLOAT_FLAGS = ["--" + f.name.replace("_", "-") for f in dataclasses.fields(mhrl.Settings) if "float" in str(f.type)]
+BAD_INPUTS += [([flag, value], None, flag) for flag in FLOAT_FLAGS for value in ["nan", "inf"]]
 
 
 @pytest.mark.parametrize("args, prepare, message", BAD_INPUTS, ids=[" ".join(a) for a, _, _ in BAD_INPUTS])
@@ -574,6 +1062,546 @@ def test_mujoco_3_12_gives_one_line_error_for_fetch(capsys, monkeypatch):
     rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--epochs", "1"])
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1 and "mujoco 3.12.0" in lines[0] and "mujoco<3.12" in lines[0], err
+
+
+def one_error_line(err: str) -> str:
+    """The single line of stderr (asserting it is one line, no traceback)."""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def change(*keys, to=None, drop=False, shrink=False):
+    """A function that changes state[keys[0]][keys[1]]...: deletes it, sets it, or cuts a tensor to one row."""
+    def apply(state):
+        for key in keys[:-1]:
+            state = state[key]
+        if drop:
+            del state[keys[-1]]
+        elif shrink:
+            state[keys[-1]] = state[keys[-1]][:1]
+        else:
+            state[keys[-1]] = to
+    return apply
+
+
+def first_critic_weight(state):
+    return next(iter(state["agent"]["networks"]["critic"]))
+
+
+DAMAGED_CHECKPOINTS = [  # (flag, change, words the message must hold)
+    ("--eval", change("agent", "networks", "critic", drop=True), "critic"),
+    ("--resume", change("agent", "networks", "critic", drop=True), "critic"),
+    ("--eval", change("training", drop=True), "training"),
+    ("--resume", change("training", "buffer", drop=True), "buffer"),
+    ("--resume", change("training", "epoch", to="one"), "epoch"),
+    ("--eval", change("agent", "normalisers", "state", "sum", to=torch.zeros(3, dtype=torch.float64)), "sum"),
+    ("--resume", change("training", "buffer", "data", "state", to=torch.zeros(2, 51, 3)), "state"),
+    ("--eval", lambda s: change("agent", "networks", "critic", first_critic_weight(s), shrink=True)(s), "critic"),
+    ("--resume", lambda s: change("agent", "networks", "critic", first_critic_weight(s), shrink=True)(s), "critic"),
+    ("--eval", change("settings", "hops", to=0), "--hops"),
+    ("--resume", change("settings", "lr", to=float("nan")), "--lr"),
+    ("--resume", change("settings", "agent", to="deep"), "agent"),
+    ("--eval", change("settings", "hidden", to="wide"), "hidden"),
+]
+
+
+@pytest.mark.parametrize("flag, damage, message", DAMAGED_CHECKPOINTS,
+                         ids=[f"{flag}-{i}-{message}" for i, (flag, _, message) in enumerate(DAMAGED_CHECKPOINTS)])
+def test_a_damaged_checkpoint_gives_one_line_error_and_exit_code_2(tmp_path, capsys, finished_run, flag, damage,
+                                                                   message):
+    """A file in the checkpoint format with a part missing, a tensor of the wrong shape, or settings
+    the command line would refuse, is refused with one line naming the file and the part."""
+    state = torch.load(finished_run[0], weights_only=True)
+    damage(state)
+    torch.save(state, tmp_path / "damaged.pt")
+    more = ["--epochs", "2", "--log", str(tmp_path / "damaged.csv")] if flag == "--resume" else []
+    rc, _, err = run_main(capsys, [flag, str(tmp_path / "damaged.pt"), "--threads", "1", *more])
+    line = one_error_line(err)
+    assert rc == 2 and line.startswith("mhrl.py: error: ") and "damaged.pt" in line and message in line, err
+    assert not (tmp_path / "damaged.csv").exists()
+
+
+UNWRITABLE = [  # (flag, the path given, relative to tmp_path unless absolute)
+    ("--log", "folder"), ("--save", "folder"), ("--save", "a_file/run.pt"), ("--log", "/proc/mhrl-test/log.csv"),
+]
+
+
+@pytest.mark.parametrize("flag, path", UNWRITABLE, ids=[" ".join(u) for u in UNWRITABLE])
+def test_an_unwritable_log_or_checkpoint_is_refused_before_any_env_is_built(tmp_path, capsys, monkeypatch, flag, path):
+    """A --log or --save that is a folder, lies under a file, or in a folder that cannot be created
+    stops the run with one line naming it, before an env is built (not after the first epoch)."""
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "a_file").write_text("a file\n")
+    monkeypatch.setattr(mhrl, "probe_env", lambda env_id: pytest.fail("an env was built before the paths were checked"))
+    rc, _, err = run_main(capsys, [*MINI, "--epochs", "1", flag, str(tmp_path / path)])
+    line = one_error_line(err)
+    assert rc == 2 and flag in line and path in line, err
+    assert sorted(os.listdir(tmp_path)) == ["a_file", "folder"] and not os.listdir(tmp_path / "folder")
+
+
+def test_a_failed_save_keeps_the_previous_checkpoint_and_leaves_no_temporary_file(tmp_path, capsys, monkeypatch):
+    """When the disk fills during epoch 2's checkpoint write (some bytes written, then the error a full
+    disk gives), the run stops with one line and exit code 1; checkpoint and log stay at epoch 1 and
+    no temporary or lock file is left behind."""
+    real_save, saves = torch.save, []
+
+    def save_until_the_disk_is_full(obj, f, *args, **kwargs):
+        saves.append(f)
+        if len(saves) == 1:
+            return real_save(obj, f, *args, **kwargs)
+        if isinstance(f, (str, os.PathLike)):
+            with open(f, "wb") as partial:
+                partial.write(b"PK\x03\x04")
+            return real_save(obj, "/dev/full")
+        f.write(b"PK\x03\x04")
+        with open("/dev/full", "wb") as full:
+            return real_save(obj, full)
+
+    monkeypatch.setattr(torch, "save", save_until_the_disk_is_full)
+    log, checkpoint = tmp_path / "log.csv", tmp_path / "run.pt"
+    rc, _, err = run_main(capsys, [*MINI, "--vector", "sync", "--epochs", "3", "--log", str(log),
+                                   "--save", str(checkpoint)])
+    line = one_error_line(err)
+    assert rc == 1 and "run.pt" in line and "intact" in line, err
+    assert torch.load(checkpoint, weights_only=True)["training"]["epoch"] == 1
+    assert [int(r["epoch"]) for r in read_csv(log)] == [1]
+    assert sorted(os.listdir(tmp_path)) == ["log.csv", "run.pt"]
+
+
+def test_a_shard_process_that_dies_is_named_in_a_one_line_error():
+    """When a ShardedVectorEnv process dies (here: SIGKILL), the next step raises RunFailed, one line
+    naming the process and how it ended (not an EOFError traceback, not a hang); close() still works."""
+    envs = mhrl.ShardedVectorEnv("FetchPush-v4", 2, 2)
+    try:
+        envs.reset(seed=[1, 2])
+        victim = envs.processes[1]
+        os.kill(victim.pid, signal.SIGKILL)
+        victim.join(5)
+        with pytest.raises(mhrl.RunFailed) as failure:
+            envs.step(np.zeros((2, 4), np.float32))
+        message = str(failure.value)
+        assert str(victim.pid) in message and "SIGKILL" in message and "\n" not in message, message
+    finally:
+        envs.close()
+    assert not any(process.is_alive() for process in envs.processes)
+
+
+# --------------------------------------------------------------------------------------------------
+# 10b. A run's files are its own; interrupts are clean
+# --------------------------------------------------------------------------------------------------
+def test_a_fresh_run_refuses_a_log_or_checkpoint_that_exists_unless_told_to_overwrite(tmp_path, capsys,
+                                                                                      finished_run):
+    """A fresh run given an existing --log or --save stops before training with one line naming the
+    file and --overwrite, and leaves the file as it was; with --overwrite the log holds the new run's
+    rows only (not two runs mixed) and the checkpoint is the new run's."""
+    checkpoint, log = finished_run
+    old_log, old_checkpoint = tmp_path / "old.csv", tmp_path / "old.pt"
+    shutil.copy(log, old_log)
+    shutil.copy(checkpoint, old_checkpoint)
+    before = {path: path.read_bytes() for path in (old_log, old_checkpoint)}
+    def run(*extra):
+        return run_main(capsys, [*MINI, "--vector", "sync", "--epochs", "1", "--seed", "1", *extra])
+    for args, taken in [(["--log", str(old_log)], "old.csv"), (["--save", str(old_checkpoint)], "old.pt"),
+                        (["--log", str(old_log), "--save", str(tmp_path / "new.pt")], "old.csv")]:
+        rc, _, err = run(*args)
+        line = one_error_line(err)
+        assert rc == 2 and taken in line and "--overwrite" in line, err
+    assert {path: path.read_bytes() for path in before} == before
+    assert sorted(os.listdir(tmp_path)) == ["old.csv", "old.pt"]
+
+    rc, _, err = run("--log", str(old_log), "--save", str(old_checkpoint), "--overwrite")
+    assert rc == 0, err
+    rows = read_csv(old_log)
+    assert [r["epoch"] for r in rows] == ["1"] and rows[0]["critic_loss"] != read_csv(log)[0]["critic_loss"]
+    assert torch.load(old_checkpoint, weights_only=True)["settings"]["seed"] == 1
+
+
+def test_resuming_a_copy_of_a_checkpoint_never_writes_the_original_runs_files(tmp_path, capsys):
+    """A run saves a.pt and logs a.csv; a copy of a.pt taken after epoch 1 is resumed once the run has
+    gone on to epoch 2. The copy does not take a.csv unless given --log (one line says so), and with
+    --log new/copy.csv (in a folder that does not exist yet) it saves to itself and leaves a.pt and
+    a.csv byte for byte as they were; its rows are those of the original run."""
+    a_pt, a_csv, copy_pt, copy_csv = (tmp_path / name for name in ["a.pt", "a.csv", "copy.pt", "new/copy.csv"])
+    rc, _, err = run_main(capsys, [*MINI, "--vector", "sync", "--epochs", "1", "--save", str(a_pt), "--log", str(a_csv)])
+    assert rc == 0, err
+    shutil.copy(a_pt, copy_pt)
+    assert run_main(capsys, ["--resume", str(a_pt), "--epochs", "2"])[0] == 0
+    original = {path: path.read_bytes() for path in (a_pt, a_csv)}
+
+    rc, _, err = run_main(capsys, ["--resume", str(copy_pt), "--epochs", "2"])
+    assert rc == 2 and "--log" in one_error_line(err), err
+    rc, _, err = run_main(capsys, ["--resume", str(copy_pt), "--epochs", "2", "--log", str(copy_csv)])
+    assert rc == 0, err
+    assert {path: path.read_bytes() for path in original} == original
+    assert torch.load(copy_pt, weights_only=True)["training"]["epoch"] == 2
+    assert numbers(read_csv(copy_csv)) == numbers(read_csv(a_csv))
+
+
+def test_closing_a_trainer_closes_every_env_it_made_the_probe_env_too():
+    """Trainer.close closes the env probe_env built (kept for its compute_reward) as well as the
+    vector env; before, the probe env was left open."""
+    trainer = mhrl.Trainer(tiny_settings(env="FetchPush-v4", episodes=2, eval_episodes=2, vector="sync"))
+    trainer.open_envs()
+    closed = []
+    for name in ("env", "envs"):
+        env = getattr(trainer, name)
+        env.close = lambda real=env.close, name=name: closed.append(name) or real()
+    trainer.close()
+    assert sorted(closed) == ["env", "envs"]
+
+
+MHRL = os.path.join(HERE, "mhrl.py")
+
+
+def parent_of(pid: int):
+    """(parent pid, state letter) of a process from /proc, or None once it has gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return int(fields[1]), fields[0]
+
+
+def children_of(pid: int) -> list[int]:
+    pids = [int(entry) for entry in os.listdir("/proc") if entry.isdigit()]
+    return [child for child in pids if (parent_of(child) or (0,))[0] == pid]
+
+
+def alive(pid: int) -> bool:
+    found = parent_of(pid)
+    return found is not None and found[1] != "Z"  # a zombie has ended; only its exit status is left
+
+
+def within(seconds: float, condition) -> bool:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def start_long_run(folder, vector: str) -> subprocess.Popen:
+    """python mhrl.py in a session of its own (its own process group, as a job in a terminal), for
+    1000 epochs of the MINI budget, logging run.csv and saving run.pt in folder."""
+    return subprocess.Popen([sys.executable, MHRL, *MINI, "--vector", vector, "--epochs", "1000",
+                             "--log", str(folder / "run.csv"), "--save", str(folder / "run.pt")],
+                            cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def wait_for_first_epoch(process: subprocess.Popen, log) -> None:
+    def logged():
+        assert process.poll() is None, process.communicate()
+        return log.exists() and len(read_csv(log)) >= 1
+    assert within(120, logged), "the run logged no epoch in 120 s"
+
+
+def end_process_group(process: subprocess.Popen, children: list[int]) -> None:
+    """Cleanup after a failed test: kill what this test started and is still there."""
+    if process.poll() is None:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+    for pid in children:
+        if alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+INTERRUPTS = [("shards", signal.SIGINT), ("shards", signal.SIGTERM), ("async", signal.SIGINT), ("sync", signal.SIGTERM)]
+# Planner diagnostics are float32 numpy means, which were seen to differ in the last bit between an
+# interrupted-and-resumed run and an uninterrupted one; every other column must match exactly.
+DIAGNOSTIC_COLUMNS = {"bound_gap", "subgoal_to_goal", "subgoal_to_achieved"}
+
+
+def same_rows(rows, expected) -> bool:
+    """Equal CSV rows, except that DIAGNOSTIC_COLUMNS need only agree to 1e-5."""
+    def close(a, b):
+        return a == b or bool(a and b and math.isclose(float(a), float(b), rel_tol=1e-5))
+
+    def exact(row):
+        return {k: v for k, v in row.items() if k not in DIAGNOSTIC_COLUMNS}
+    return len(rows) == len(expected) and all(
+        exact(a) == exact(b) and all(close(a.get(k), b.get(k)) for k in DIAGNOSTIC_COLUMNS)
+        for a, b in zip(rows, expected))
+
+
+def test_interrupted_runs_stop_cleanly_and_resume_as_if_never_interrupted(tmp_path, capsys):
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) or SIGTERM (to the main process
+    only, as batch systems and Ray do) in the middle of a run, with each vector env (INTERRUPTS, run
+    side by side to save time): exit code 130 or 143, one line on stderr from all the run's processes
+    together and no traceback, every env process gone within 5 s, the checkpoint loadable and the
+    log its prefix, no temporary or lock file left; resumed, the run logs the same rows (timings
+    aside) as one never interrupted."""
+    runs = {}  # (vector, signal) -> (folder, process, its children)
+    try:
+        for vector, signum in INTERRUPTS:
+            folder = tmp_path / f"{vector}-{signum.name}"
+            folder.mkdir()
+            runs[vector, signum] = folder, start_long_run(folder, vector), []
+        for (vector, signum), (folder, process, children) in runs.items():
+            wait_for_first_epoch(process, folder / "run.csv")
+            children += children_of(process.pid)
+            assert len(children) == (0 if vector == "sync" else 2), (vector, children)
+            if signum == signal.SIGINT:
+                os.killpg(process.pid, signum)
+            else:
+                os.kill(process.pid, signum)
+        for (vector, signum), (folder, process, children) in runs.items():
+            _, err = process.communicate(timeout=60)
+            assert process.returncode == 128 + signum, (vector, err)
+            assert signum.name in one_error_line(err) and "intact" in err, (vector, err)
+            assert within(5, lambda: not any(alive(pid) for pid in children)), [parent_of(pid) for pid in children]
+    finally:
+        for _, process, children in runs.values():
+            end_process_group(process, children)
+
+    uninterrupted = {}  # epochs -> rows of a run never interrupted
+    for (vector, signum), (folder, _, _) in runs.items():
+        log, checkpoint = folder / "run.csv", folder / "run.pt"
+        state = torch.load(checkpoint, weights_only=True)
+        saved = numbers([{k: "" if v is None else str(v) for k, v in row.items()}  # as csv writes them
+                         for row in state["training"]["log_rows"]])
+        epochs = state["training"]["epoch"] + 1
+        assert epochs >= 2 and numbers(read_csv(log)) in (saved, saved[:-1]), vector
+        assert sorted(os.listdir(folder)) == ["run.csv", "run.pt"], vector
+        rc, _, err = run_main(capsys, ["--resume", str(checkpoint), "--epochs", str(epochs), "--vector", "sync"])
+        assert rc == 0, err
+        if epochs not in uninterrupted:
+            reference = tmp_path / f"uninterrupted-{epochs}.csv"
+            rc, _, err = run_main(capsys, [*MINI, "--vector", "sync", "--epochs", str(epochs), "--log", str(reference)])
+            assert rc == 0, err
+            uninterrupted[epochs] = numbers(read_csv(reference))
+        assert same_rows(numbers(read_csv(log)), uninterrupted[epochs]), (vector, signum.name)
+
+
+def test_a_run_holds_its_files_while_it_runs_and_killed_outright_leaves_no_process_behind(tmp_path, capsys):
+    """While a run trains, another run may not write its --save or --log (not even with --overwrite)
+    nor resume its checkpoint: one line says the file is in use. SIGKILL to its main process (no
+    chance to clean up) leaves no shard process alive and no lock held: the checkpoint resumes."""
+    log, checkpoint = tmp_path / "run.csv", tmp_path / "run.pt"
+    process, children = start_long_run(tmp_path, "shards"), []
+    try:
+        wait_for_first_epoch(process, log)
+        for args in (["--save", str(checkpoint), "--log", str(tmp_path / "other.csv"), "--overwrite"],
+                     ["--log", str(log), "--save", str(tmp_path / "other.pt"), "--overwrite"],
+                     ["--resume", str(checkpoint), "--epochs", "2000"]):
+            rc, _, err = run_main(capsys, [*MINI, "--vector", "sync", "--epochs", "1", *args])
+            assert rc == 2 and "in use" in one_error_line(err), err
+        children = children_of(process.pid)
+        assert len(children) == 2, children
+        os.kill(process.pid, signal.SIGKILL)
+        process.wait(timeout=10)
+        assert within(5, lambda: not any(alive(pid) for pid in children)), [parent_of(pid) for pid in children]
+    finally:
+        end_process_group(process, children)
+    epoch = torch.load(checkpoint, weights_only=True)["training"]["epoch"]
+    rc, _, err = run_main(capsys, ["--resume", str(checkpoint), "--epochs", str(epoch + 1), "--vector", "sync"])
+    assert rc == 0, err
+    assert [int(r["epoch"]) for r in read_csv(log)] == list(range(1, epoch + 2))
+
+
+# --------------------------------------------------------------------------------------------------
+# 10c. Precision (bf16 products, fp32 geometry), progress, --minutes, the planner's diagnostics
+# --------------------------------------------------------------------------------------------------
+def every_linear(agent):
+    """(Sequential, index, layer) for every Linear layer of the agent's networks."""
+    return [(block, i, layer) for name in agent.NETWORKS for block in getattr(agent, name).modules()
+            if isinstance(block, torch.nn.Sequential) for i, layer in enumerate(block)
+            if isinstance(layer, torch.nn.Linear)]
+
+
+def test_fp32_precision_changes_no_layer_and_no_number():
+    info = env_info()
+    torch.manual_seed(0)
+    agent = mhrl.Agent(tiny_settings(), info)
+    twin = __import__("copy").deepcopy(agent)
+    mhrl.use_matmul_precision(agent, "fp32")
+    assert all(type(layer) is torch.nn.Linear for _, _, layer in every_linear(agent))
+    batch, triplets = synthetic_batch(info, 64, seed=1)
+    losses, twin_losses = agent.update(batch, triplets), twin.update(batch, triplets)
+    assert all(torch.equal(losses[k], twin_losses[k]) for k in losses)
+    assert all(torch.equal(p, q) for n in agent.NETWORKS
+               for p, q in zip(getattr(agent, n).parameters(), getattr(twin, n).parameters()))
+
+
+def test_bf16_rounds_only_hidden_products_and_keeps_heads_distances_losses_and_adam_fp32():
+    info = env_info()
+    torch.manual_seed(0)
+    agent = mhrl.Agent(tiny_settings(), info)
+    reference = __import__("copy").deepcopy(agent)
+    mhrl.use_matmul_precision(agent, "bf16")
+    for block, i, layer in every_linear(agent):  # a LayerNorm follows: bf16; an output layer: fp32
+        followed_by_norm = i + 1 < len(block) and isinstance(block[i + 1], torch.nn.LayerNorm)
+        assert type(layer) is (mhrl.BF16Linear if followed_by_norm else mhrl.FP32Linear)
+    products = []
+    hook = torch.nn.modules.module.register_module_forward_hook(
+        lambda module, inputs, output: products.append((type(module), output.dtype))
+        if isinstance(module, torch.nn.Linear) else None)
+    try:
+        batch, triplets = synthetic_batch(info, 64, seed=1)
+        losses = agent.update(batch, triplets)
+    finally:
+        hook.remove()
+    assert {dtype for kind, dtype in products if kind is mhrl.BF16Linear} == {torch.bfloat16}
+    assert {dtype for kind, dtype in products if kind is mhrl.FP32Linear} == {torch.float32}
+    assert all(v.dtype == torch.float32 for v in losses.values())
+    for optimiser in agent.optimisers.values():
+        for state in optimiser.state.values():
+            assert state["exp_avg"].dtype == state["exp_avg_sq"].dtype == torch.float32
+    assert all(p.dtype == torch.float32 for n in agent.NETWORKS for p in getattr(agent, n).parameters())
+    # Heads and distances are fp32 numbers, not bf16 ones in fp32 clothing: most of their values are
+    # not representable in bf16 (8 significant bits), which bf16-rounded outputs would all be.
+    state = agent.state_norm(batch["state"])
+    z = agent.critic.encode_goal(state, agent.goal_norm(batch["goal"]))
+    phi, h = agent.critic.heads(z)
+    distance = agent.critic.latent_distance(z.flip(0), z)
+    for value in (phi, h, distance):
+        assert value.dtype == torch.float32
+        assert (value != value.bfloat16().float()).float().mean() > 0.5
+    # The same maths: one update from the same weights gives the fp32 losses up to bf16 rounding.
+    reference_losses = reference.update(batch, triplets)
+    for key in reference_losses:
+        assert torch.allclose(losses[key], reference_losses[key], rtol=0.03, atol=1e-3), key
+
+
+def test_auto_precision_is_bf16_only_where_the_cpu_has_amx_bf16_and_the_evidence_is_in(tmp_path, monkeypatch):
+    amd = tmp_path / "amd"
+    amd.write_text("processor\t: 0\nflags\t\t: fpu sse sse2 avx avx2 fma\n")
+    sapphire = tmp_path / "sapphire"
+    sapphire.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 amx_tile amx_int8 amx_bf16\n")
+    assert not mhrl.cpu_has_amx_bf16(str(amd))
+    assert mhrl.cpu_has_amx_bf16(str(sapphire))
+    assert not mhrl.cpu_has_amx_bf16(str(tmp_path / "missing"))  # not Linux: no detection, fp32
+    for evidence in [False, True]:  # AUTO_PICKS_BF16: whether results/precision_ab showed equal learning
+        monkeypatch.setattr(mhrl, "AUTO_PICKS_BF16", evidence)
+        for has_amx in [False, True]:
+            monkeypatch.setattr(mhrl, "cpu_has_amx_bf16", lambda: has_amx)
+            assert mhrl.resolve_precision("auto") == ("bf16" if evidence and has_amx else "fp32")
+            assert mhrl.resolve_precision("fp32") == "fp32" and mhrl.resolve_precision("bf16") == "bf16"
+
+
+def test_the_log_and_checkpoint_record_the_precision_used_and_a_resume_keeps_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(mhrl, "cpu_has_amx_bf16", lambda: False)  # auto resolves to fp32 here
+    log, checkpoint = tmp_path / "run.csv", tmp_path / "run.pt"
+    rc, out, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--epochs", "1", *TINY,
+                                   "--log", str(log), "--save", str(checkpoint)])
+    assert rc == 0 and "fp32 products" in out
+    assert read_csv(log)[0]["precision"] == "fp32"
+    assert torch.load(checkpoint, weights_only=True)["settings"]["precision"] == "fp32"
+    log2, checkpoint2 = tmp_path / "bf16.csv", tmp_path / "bf16.pt"
+    rc, out, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--epochs", "1", *TINY,
+                                   "--precision", "bf16", "--log", str(log2), "--save", str(checkpoint2)])
+    assert rc == 0 and "bf16 products" in out
+    rc, out, _ = run_main(capsys, ["--resume", str(checkpoint2), "--epochs", "2"])
+    assert rc == 0
+    assert [row["precision"] for row in read_csv(log2)] == ["bf16", "bf16"]
+
+
+def test_minutes_stops_at_the_first_epoch_end_after_the_limit_and_a_resume_trains_on(tmp_path, capsys):
+    log, checkpoint = tmp_path / "run.csv", tmp_path / "run.pt"
+    args = ["--env", "PointMaze_Medium_Diverse_GR-v3", "--epochs", "5", *TINY, "--log", str(log),
+            "--save", str(checkpoint)]
+    rc, out, _ = run_main(capsys, args + ["--minutes", "0.0001"])  # 6 ms: over after the first epoch
+    assert rc == 0 and "stopping after epoch 1: --minutes 0.0001 reached" in out
+    assert len(read_csv(log)) == 1
+    assert torch.load(checkpoint, weights_only=True)["training"]["epoch"] == 1
+    rc, out, _ = run_main(capsys, ["--resume", str(checkpoint), "--minutes", "0.0001"])
+    assert rc == 0 and [row["epoch"] for row in read_csv(log)] == ["1", "2"]
+    rc, out, _ = run_main(capsys, ["--resume", str(checkpoint)])  # no limit given: to --epochs
+    assert rc == 0 and [row["epoch"] for row in read_csv(log)] == ["1", "2", "3", "4", "5"]
+
+
+class FakeClock:
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_progress_off_a_terminal_is_a_plain_line_at_most_once_a_minute_with_cycle_rate_losses_and_etas(
+        capsys, monkeypatch):
+    clock = FakeClock()
+    monkeypatch.setattr(mhrl.time, "perf_counter", clock)
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: False, raising=False)
+    trainer = type("FakeTrainer", (), {})()
+    trainer.s = tiny_settings(env="FetchPush-v4", epochs=3, cycles=4, updates=10)
+    trainer.epoch, trainer.updates, trainer.env_steps = 0, 0, 0
+    progress = mhrl.Progress(trainer)
+    capsys.readouterr()
+    lines = []
+    for cycle in range(1, 5):  # 25 s a cycle: a line after the first, then only once 60 s have passed
+        clock.now += 25
+        trainer.updates += 10
+        trainer.env_steps += 100
+        progress.cycle_done(cycle, {"critic_loss": torch.tensor(0.125), "worker_loss": torch.tensor(2.5)})
+        lines += [line for line in capsys.readouterr().out.splitlines() if line]
+    assert len(lines) == 2 and not any("\r" in line for line in lines)
+    first, second = lines
+    # After cycle 1 of 4 in 25 s: 75 s left in the epoch, then 2 more epochs of 100 s each.
+    assert "epoch 1/3 cycle 1/4" in first and "env steps 100" in first and "0.4 updates/s" in first
+    assert "critic 0.125" in first and "worker 2.5" in first
+    assert "epoch ETA 1m15s" in first and "run ETA 4m35s" in first
+    assert "cycle 4/4" in second and "epoch ETA 0m00s" in second and "run ETA 3m20s" in second
+
+
+def test_acting_flat_makes_a_hierarchical_agent_act_as_the_flat_baseline():
+    info = env_info()
+    torch.manual_seed(0)
+    agent = mhrl.Agent(tiny_settings(agent="hier"), info)
+    rng = np.random.default_rng(0)
+    state, goal = rng.standard_normal((5, 6)).astype(np.float32), rng.standard_normal((5, 3)).astype(np.float32)
+    planned = agent.act(state, goal)
+    with mhrl.acting_flat(agent):
+        flat = agent.act(state, goal)
+    assert agent.hierarchical
+    with torch.no_grad():
+        direct = agent.worker(agent.state_norm(state), agent.goal_norm(goal)).numpy()
+    assert np.array_equal(flat, direct) and not np.allclose(planned, direct)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_planner_diagnostics_bound_gap_is_nonnegative_for_mrn_and_subgoal_distances_are_in_goal_units(seed):
+    info = env_info()
+    torch.manual_seed(seed)
+    agent = mhrl.Agent(tiny_settings(agent="hier", hops=2), info)
+    rng = np.random.default_rng(seed)
+    n, T = 3, info.horizon
+    episodes = [{"state": rng.standard_normal((n, T + 1, 6)).astype(np.float32),
+                 "achieved_goal": rng.standard_normal((n, T + 1, 3)).astype(np.float32),
+                 "goal": np.repeat(rng.standard_normal((n, 1, 3)), T, 1).astype(np.float32),
+                 "action": np.zeros((n, T, 2), np.float32)}]
+    agent.goal_norm.mean, agent.goal_norm.std = torch.tensor([1.0, -2.0, 0.5]), torch.tensor([2.0, 0.5, 1.0])
+    constant = torch.tensor([0.5, -1.0, 9.0])  # the last coordinate beyond the +-5 clip
+    agent.decoder.forward = lambda z: constant.expand(z.shape[0], 3)
+    diagnostics = mhrl.planner_diagnostics(agent, episodes)
+    assert diagnostics["bound_gap"] >= -1e-5  # Eq. (9) applied N times, for any MRN weights
+    subgoal = np.array([0.5 * 2.0 + 1.0, -1.0 * 0.5 - 2.0, 5.0 * 1.0 + 0.5])  # clipped, then un-normalised
+    goals = episodes[0]["goal"].reshape(-1, 3)
+    achieved = episodes[0]["achieved_goal"][:, :-1].reshape(-1, 3)
+    assert diagnostics["subgoal_to_goal"] == pytest.approx(np.linalg.norm(subgoal - goals, axis=-1).mean(), rel=1e-5)
+    assert diagnostics["subgoal_to_achieved"] == pytest.approx(np.linalg.norm(subgoal - achieved, axis=-1).mean(),
+                                                               rel=1e-5)
+
+
+def test_the_log_has_the_planners_diagnostics_for_hier_and_leaves_them_empty_for_flat(tmp_path, capsys):
+    for agent in ["hier", "flat"]:
+        log = tmp_path / f"{agent}.csv"
+        rc, _, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--agent", agent, "--epochs", "1",
+                                     *TINY, "--log", str(log)])
+        assert rc == 0
+        row = read_csv(log)[0]
+        diagnostics = ["success_rate_flat_acting", "bound_gap", "subgoal_to_goal", "subgoal_to_achieved"]
+        if agent == "hier":
+            assert all(row[k] not in ("", "nan") for k in diagnostics)
+            assert float(row["bound_gap"]) >= -1e-5
+            assert 0 <= float(row["success_rate_flat_acting"]) <= 1
+        else:
+            assert all(row[k] == "" for k in diagnostics)
+        assert float(row["action_penalty"]) >= 0  # the penalty part of worker_loss, for both agents
+        assert float(row["action_penalty"]) <= float(row["worker_loss"]) + 50
 
 
 # --------------------------------------------------------------------------------------------------

@@ -83,7 +83,7 @@ def main() -> None:
     settings = mhrl.Settings()  # the authors' settings: hier, small worker, 2 hops, lambda 1, batch 1024
     info = mhrl.EnvInfo("FetchPush-v4", 25, 3, 4, 1.0, 50, 0.0, "is_success", False)
     fast = mhrl.Agent(settings, info)
-    plain, plain_fused, fast_bf16, fast_twin = (copy.deepcopy(fast) for _ in range(4))
+    plain, plain_fused, fast_bf16, fast_twin, fast_autocast = (copy.deepcopy(fast) for _ in range(5))
     mhrl.use_matmul_precision(fast_bf16, "bf16")
     for name, optimiser in plain.optimisers.items():  # Adam's default step, as a plain implementation has
         plain.optimisers[name] = torch.optim.Adam(getattr(plain, name).parameters(), lr=settings.lr)
@@ -94,7 +94,7 @@ def main() -> None:
                 "achieved_goal": rng.standard_normal((n, T + 1, 3)).astype(np.float32),
                 "goal": rng.standard_normal((n, T, 3)).astype(np.float32),
                 "action": rng.uniform(-1, 1, (n, T, 4)).astype(np.float32)}
-    for agent in (fast, plain, plain_fused, fast_bf16, fast_twin):
+    for agent in (fast, plain, plain_fused, fast_bf16, fast_twin, fast_autocast):
         agent.update_normalisers(episodes, np.random.default_rng(1), lambda a, g: -np.ones(len(a)))
 
     def reward_fn(achieved, goal):
@@ -118,6 +118,13 @@ def main() -> None:
     relative = {k: abs(float(losses_bf16[k] - losses_fp32[k])) / max(1e-8, abs(float(losses_fp32[k]))) for k in losses_fp32}
     print("bf16 against fp32, one update from the same weights, relative loss difference: "
           + ", ".join(f"{k.replace('_loss', '')} {v:.1e}" for k, v in relative.items()))
+    # What --precision bf16 avoids: autocast around the whole update rounds heads, Q and losses to bf16.
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        losses_autocast = fast_autocast.update(*minibatch(50))
+    print("planner / worker loss of that update: fp32 " + " / ".join(f"{float(losses_fp32[k]):.4f}" for k in
+          ["planner_loss", "worker_loss"]) + ", --precision bf16 " + " / ".join(f"{float(losses_bf16[k]):.4f}" for k in
+          ["planner_loss", "worker_loss"]) + ", torch.autocast over the whole update " + " / ".join(
+          f"{float(losses_autocast[k]):.4f}" for k in ["planner_loss", "worker_loss"]))
     if not mhrl.cpu_has_amx_bf16():
         print("note: this CPU has no AMX-BF16; bf16 products are emulated and slow here")
 

@@ -1,0 +1,81 @@
+"""bf16 matrix products against fp32: does --precision bf16 learn as fp32 does, and how much faster is it?
+
+    python results/precision_ab.py        # the table of results/README.md ("Precision") and precision_ab.png
+
+The runs (results/precision_ab/<task>/<precision>/seed<k>.csv) come in pairs: the same flags and
+seed, fp32 and bf16, started together and run side by side (one torch thread each), so that the two
+runs of a pair meet the same machine load and their per-update times can be compared. The jobs are
+in results/jobs_precision_ab.txt.
+
+Per run, two scores: `mean` is the success rate averaged over every epoch (the area under the
+curve: how fast it learns) and `last` the last epoch's (each a 100-episode evaluation). The claim
+"bf16 learns worse than fp32" is judged by the rule of results/README.md (stats.verdict on the two
+methods' rliable IQM 95% intervals): it holds only if bf16's interval lies wholly below fp32's. The
+per-seed differences bf16 - fp32 are printed beside it. `auto` may pick bf16 only if the claim does
+not hold on every task and score.
+"""
+from __future__ import annotations
+
+import glob
+import os
+
+import numpy as np
+
+import stats
+
+HERE = os.path.join(stats.RESULTS, "precision_ab")
+TASKS = {"fetchpush_flat_capable": "FetchPush-v4, flat agent, capable worker (authors' schedule)",
+         "pointmaze_hier_small": "PointMaze Medium, hierarchy + reg. (λ=1), small worker"}
+
+
+def runs_of(task: str, precision: str) -> dict[int, dict[str, np.ndarray]]:
+    paths = glob.glob(os.path.join(HERE, task, precision, "seed*.csv"))
+    return {int(os.path.basename(p)[4:-4]): stats.read_log(p) for p in sorted(paths)}
+
+
+def per_update_ms(run: dict[str, np.ndarray]) -> float:
+    updates = np.diff(np.concatenate([[0], run["updates"]]))
+    return float(1000 * run["update_seconds"].sum() / max(1, updates.sum()))
+
+
+def main() -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, len(TASKS), figsize=(6 * len(TASKS), 4), squeeze=False)
+    print("| task | score | fp32 IQM [95% CI] | bf16 IQM [95% CI] | bf16 − fp32 per seed | 'bf16 learns worse' |"
+          " ms per update fp32 → bf16 (pairs side by side) |")
+    print("|---|---|---|---|---|---|---|")
+    for axis, (task, title) in zip(axes[0], TASKS.items()):
+        fp32, bf16 = runs_of(task, "fp32"), runs_of(task, "bf16")
+        seeds = sorted(s for s in fp32 if s in bf16 and len(fp32[s]["success_rate"]) == len(bf16[s]["success_rate"]))
+        if not seeds:
+            print(f"| {title} | no complete pair yet | | | | | |")
+            continue
+        length = min(len(fp32[s]["success_rate"]) for s in seeds)
+        for score, cut in [("mean over epochs", slice(0, length)), ("last epoch", slice(length - 1, length))]:
+            x = np.array([bf16[s]["success_rate"][cut].mean() for s in seeds])
+            y = np.array([fp32[s]["success_rate"][cut].mean() for s in seeds])
+            bx, by = stats.iqm_interval(x), stats.iqm_interval(y)
+            worse = stats.verdict(">", by[1:], bx[1:])  # "fp32 > bf16"
+            times = (f"{np.mean([per_update_ms(fp32[s]) for s in seeds]):.0f} → "
+                     f"{np.mean([per_update_ms(bf16[s]) for s in seeds]):.0f}") if score.startswith("mean") else ""
+            print(f"| {title} | {score} | {stats.fmt(*by)} | {stats.fmt(*bx)} | "
+                  f"{', '.join(f'{d:+.2f}' for d in x - y)} | {worse} | {times} |")
+        steps = fp32[seeds[0]]["env_steps"][:length]
+        for precision, runs, colour in [("fp32", fp32, "tab:blue"), ("bf16", bf16, "tab:orange")]:
+            curves = np.stack([runs[s]["success_rate"][:length] for s in seeds])
+            point, low, high = stats.iqm_curve(curves)
+            axis.plot(steps, point, color=colour, marker=".", label=f"{precision} ({len(seeds)} seeds)")
+            axis.fill_between(steps, low, high, color=colour, alpha=0.2)
+        axis.set(title=title, xlabel="env steps", ylabel="success rate (100 episodes)")
+        axis.grid(alpha=0.3)
+        axis.legend()
+    figure.suptitle("--precision bf16 against fp32: IQM over seeds, band its 95% CI (stratified bootstrap)")
+    figure.tight_layout()
+    figure.savefig(os.path.join(stats.RESULTS, "precision_ab.png"), dpi=110)
+
+
+if __name__ == "__main__":
+    main()
