@@ -52,6 +52,8 @@ def main() -> None:
         seeds = sorted(s for s in fp32 if s in bf16 and len(fp32[s]["success_rate"]) == len(bf16[s]["success_rate"]))
         if not seeds:
             print(f"| {title} | no complete pair yet | | | | | |")
+            axis.set(title=title, xticks=[], yticks=[])
+            axis.text(0.5, 0.5, "no complete pair yet", ha="center", va="center", transform=axis.transAxes)
             continue
         length = min(len(fp32[s]["success_rate"]) for s in seeds)
         for score, cut in [("mean over epochs", slice(0, length)), ("last epoch", slice(length - 1, length))]:
@@ -69,6 +71,8 @@ def main() -> None:
             point, low, high = stats.iqm_curve(curves)
             axis.plot(steps, point, color=colour, marker=".", label=f"{precision} ({len(seeds)} seeds)")
             axis.fill_between(steps, low, high, color=colour, alpha=0.2)
+        chance = stats.CHANCE["FetchPush-v4" if task.startswith("fetchpush") else "PointMaze_Medium_Diverse_GR-v3"]
+        axis.axhline(chance, color="grey", linestyle=":", label=f"chance, zero action ({chance:g})")
         axis.set(title=title, xlabel="env steps", ylabel="success rate (100 episodes)")
         axis.grid(alpha=0.3)
         axis.legend()

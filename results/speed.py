@@ -2,6 +2,7 @@
 and mhrl's update in fp32 against the same update with bf16 matrix products (--precision bf16).
 
     python results/speed.py [--threads 2] [--repeats 20]
+    python results/speed.py --threads 1 --profile bf16     # torch.profiler's table of five bf16 updates
 
 The plain update follows Algorithm 1 literally: each Q in its own critic call, e2(s, g) recomputed
 by the decoder, worker and planner steps, weight gradients for every parameter (only the
@@ -77,6 +78,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--profile", choices=["fp32", "bf16"], help="print torch.profiler's table of 5 updates and stop")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -127,6 +129,16 @@ def main() -> None:
           f"{float(losses_autocast[k]):.4f}" for k in ["planner_loss", "worker_loss"]))
     if not mhrl.cpu_has_amx_bf16():
         print("note: this CPU has no AMX-BF16; bf16 products are emulated and slow here")
+
+    if args.profile:  # where an update's time goes, by operator
+        from torch.profiler import profile
+        agent = fast_bf16 if args.profile == "bf16" else fast
+        data = [minibatch(200 + i) for i in range(5)]
+        with profile() as profiler:
+            for batch in data:
+                agent.update(*batch)
+        print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+        return
 
     variants = [("plain", lambda b: plain_update(plain, *b)),
                 ("plain + fused Adam", lambda b: plain_update(plain_fused, *b)),
