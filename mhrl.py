@@ -94,9 +94,8 @@ class Settings:
     threads: int = setting(0, "torch threads (0: every core this process may use; use 1 per run when running two)")
     minutes: float = setting(0.0, "stop at the first epoch end after this many minutes of training in this "
                              "invocation, checkpoint and log written (0: no limit; --resume trains on)")
-    precision: str = setting("auto", "matrix products in fp32, or in bf16 (hidden Linear layers only; heads, distances, "
-                             "losses, optimiser state stay fp32); auto: fp32 until results/precision_ab shows bf16 "
-                             "learns as fp32 does, then bf16 where the CPU has AMX-BF16",
+    precision: str = setting("auto", "bf16: hidden layers' matrix products in bf16, heads, losses, optimiser in fp32; "
+                             "auto: fp32 until results/precision_ab shows bf16 learns as well, then bf16 on AMX CPUs",
                              ["auto", "fp32", "bf16"])
     vector: str = setting("auto", "vector env: sync (in this process), shards (a process per core), async "
                           "(Gymnasium's, a process per env); auto: shards when an env step costs > 0.3 ms",
