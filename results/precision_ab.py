@@ -60,7 +60,8 @@ def main() -> None:
             x = np.array([bf16[s]["success_rate"][cut].mean() for s in seeds])
             y = np.array([fp32[s]["success_rate"][cut].mean() for s in seeds])
             bx, by = stats.iqm_interval(x), stats.iqm_interval(y)
-            worse = stats.verdict(">", by[1:], bx[1:])  # "fp32 > bf16"
+            worse = (stats.verdict(">", by[1:], bx[1:]) if len(seeds) >= 3  # "fp32 > bf16"
+                     else f"not judged: {len(seeds)} seed{'s' if len(seeds) > 1 else ''}, the rule needs 3")
             times = (f"{np.mean([per_update_ms(fp32[s]) for s in seeds]):.0f} → "
                      f"{np.mean([per_update_ms(bf16[s]) for s in seeds]):.0f}") if score.startswith("mean") else ""
             print(f"| {title} | {score} | {stats.fmt(*by)} | {stats.fmt(*bx)} | "

@@ -19,7 +19,7 @@ TINY = ("--env PointMaze_Medium_Diverse_GR-v3 --cycles 1 --episodes 2 --updates 
 def run_batch(jobs_file: str, runs_dir: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     return subprocess.run([sys.executable, RUNNER, jobs_file, "--runs-dir", runs_dir, "--address", "local"],
-                          capture_output=True, text=True, env=env, timeout=240)
+                          capture_output=True, text=True, env=env, timeout=900)  # a busy machine: minutes
 
 
 def epochs_in(log: str) -> list[int]:

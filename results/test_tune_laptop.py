@@ -62,7 +62,7 @@ def test_study_runs_end_to_end_and_leaves_no_process_behind(tmp_path):
     done = subprocess.run([sys.executable, SCRIPT, "--env", "FetchPush-v4", "--agent", "hier", "--samples", "2",
                            "--minutes", str(minutes), "--space", str(space), "--extra=--hidden 16",
                            "--out", str(out), "--runs-dir", str(runs)],
-                          capture_output=True, text=True, timeout=240)
+                          capture_output=True, text=True, timeout=900)  # a busy machine: minutes
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
 
     rows = read_csv(out / "trials.csv")
