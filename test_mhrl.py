@@ -827,7 +827,8 @@ def test_critic_step_descends_eq_2_with_target_nets_clipped_targets_and_lambda(a
             else:
                 assert (q_ik > -1.0).all()
             q_ik = q_ik.clamp(low, 0.0)
-        residual = hand_q(twin.critic, state_i, action_i, goal_j) + hand_q(twin.critic, state_j, action_j, goal_k) - q_ik
+        q_ij, q_jk = hand_q(twin.critic, state_i, action_i, goal_j), hand_q(twin.critic, state_j, action_j, goal_k)
+        residual = q_ij + q_jk - q_ik
         expected = expected + lam * (residual ** 2 / torch.from_numpy(triplets["span"]) ** 2).mean()
     assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
     assert_gradient_of(expected, twin.critic, grads, "critic")
