@@ -28,9 +28,25 @@ TASKS = {"fetchpush_flat_capable": "FetchPush-v4, flat agent, capable worker (au
          "pointmaze_hier_small": "PointMaze Medium, hierarchy + reg. (λ=1), small worker"}
 
 
+def planned_epochs() -> dict[str, int]:
+    """--epochs of every job of results/jobs_precision_ab.txt, by its log path under results/."""
+    planned = {}
+    with open(os.path.join(stats.RESULTS, "jobs_precision_ab.txt")) as file:
+        for line in file:
+            if line.strip() and not line.startswith("#"):
+                words = line.split()
+                planned[words[0]] = int(words[words.index("--epochs") + 1])
+    return planned
+
+
 def runs_of(task: str, precision: str) -> dict[int, dict[str, np.ndarray]]:
-    paths = glob.glob(os.path.join(HERE, task, precision, "seed*.csv"))
-    return {int(os.path.basename(p)[4:-4]): stats.read_log(p) for p in sorted(paths)}
+    """The finished runs (all their --epochs logged) of one task and precision, by seed."""
+    planned, runs = planned_epochs(), {}
+    for path in sorted(glob.glob(os.path.join(HERE, task, precision, "seed*.csv"))):
+        run = stats.read_log(path)
+        if len(run.get("epoch", [])) == planned.get(os.path.relpath(path, stats.RESULTS)):
+            runs[int(os.path.basename(path)[4:-4])] = run
+    return runs
 
 
 def per_update_ms(run: dict[str, np.ndarray]) -> float:
@@ -49,7 +65,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for axis, (task, title) in zip(axes[0], TASKS.items()):
         fp32, bf16 = runs_of(task, "fp32"), runs_of(task, "bf16")
-        seeds = sorted(s for s in fp32 if s in bf16 and len(fp32[s]["success_rate"]) == len(bf16[s]["success_rate"]))
+        seeds = sorted(s for s in fp32 if s in bf16)  # pairs whose two runs are both finished
         if not seeds:
             print(f"| {title} | no complete pair yet | | | | | |")
             axis.set(title=title, xticks=[], yticks=[])
