@@ -65,6 +65,9 @@ class Settings:
     reg: Optional[float] = setting(None, "lambda of Eq. (2), the trajectory regulariser weight (default 1 for hier, 0 for flat)")
     seed: int = setting(0, "seed of every random number the run draws")
     # Schedule
+    preset: str = setting("paper", "paper: the authors' schedule, the defaults of the flags below; laptop: the schedule "
+                          "results/tune_laptop.py chose for two CPU cores (Fetch, PointMaze); flags given override it",
+                          ["paper", "laptop"])
     epochs: int = setting(100, "training epochs (an evaluation and a checkpoint after each)")
     cycles: int = setting(50, "cycles per epoch: collect, then update")
     episodes: int = setting(20, "episodes collected per cycle, side by side in a vector env")
@@ -977,7 +980,7 @@ class Trainer:
                    "collect_seconds": collect_seconds, "update_seconds": update_seconds,
                    "eval_seconds": eval_seconds, "epoch_seconds": epoch_seconds, "wall_seconds": self.wall_seconds,
                    **{k: v for k, v in evaluation.items() if k != "success_rate"},
-                   "precision": s.precision}
+                   "precision": s.precision, "preset": s.preset}
             self.log_rows.append(row)
             progress.write(f"epoch {self.epoch:3d}/{s.epochs} | env steps {self.env_steps:9d} | success {success:.3f} | "
                            f"critic {row['critic_loss']:.4f} | {epoch_seconds:6.1f} s (collect {collect_seconds:.1f}, "
@@ -1164,7 +1167,7 @@ class Progress:
         self.last_plain_line = -math.inf
         s = self.s
         print(f"mhrl: {s.env} | {s.agent} agent, {s.worker} worker, {s.critic} critic, hops {s.hops}, "
-              f"lambda {s.lam:g} | {s.precision} products | torch threads {update_threads(s)} | epoch {trainer.epoch + 1}"
+              f"lambda {s.lam:g} | {s.precision} products | torch threads {update_threads(s)} | {s.preset} preset, epoch {trainer.epoch + 1}"
               f"/{s.epochs}: {s.cycles} cycles x ({s.episodes} episodes, {s.updates} updates of {s.batch_size})"
               + (f" | stop after {s.minutes:g} min" if s.minutes else ""), flush=True)
         self.bar = None
@@ -1583,6 +1586,34 @@ def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
     return Settings(**given), set(given)
 
 
+# --- Presets: schedules, never the method's maths ---------------------------------------------------
+# 'paper' is the authors' schedule, the flags' own defaults. 'laptop' is the schedule that
+# results/tune_laptop.py measured to learn fastest in wall-clock minutes on two CPU cores, for each
+# env family it studied (results/README.md, "The laptop preset"). A preset sets only the flags of
+# PRESET_SETTINGS, and only those not on the command line.
+PRESET_SETTINGS = {"cycles", "episodes", "updates", "batch_size", "eval_episodes", "vector"}
+PRESETS: dict[str, dict[str, dict]] = {
+    "paper": {},
+    "laptop": {},
+}
+
+
+def env_family(env: str) -> str:
+    return next((f for f in ("Fetch", "PointMaze", "HandManipulate") if env.startswith(f)), env)
+
+
+def apply_preset(s: Settings, given: set[str]) -> Settings:
+    """The settings with the preset's schedule for the env's family, except for the flags given."""
+    if s.preset == "paper":
+        return s
+    schedules = PRESETS[s.preset]
+    if env_family(s.env) not in schedules:
+        studied = ", ".join(schedules) or "no env yet"
+        raise UsageError(f"--preset {s.preset} has schedules for {studied}, not for '{s.env}': "
+                         "use --preset paper, or give the schedule flags")
+    return dataclasses.replace(s, **{k: v for k, v in schedules[env_family(s.env)].items() if k not in given})
+
+
 def available_cores() -> int:
     return max(1, len(os.sched_getaffinity(0)))
 
@@ -1596,12 +1627,13 @@ def main(argv: Optional[list[str]] = None) -> int:
     try:
         with contextlib.ExitStack() as held:  # the locks on the run's files, released however main ends
             settings, given = parse_args(argv)
+            settings = apply_preset(settings, given)
             check_settings(settings)
             torch.set_num_threads(update_threads(settings))
             if settings.eval:
                 return evaluate_checkpoint(settings, given)
             if settings.benchmark:
-                return benchmark(settings)
+                return benchmark(settings, given)
             state = load_checkpoint(settings.resume) if settings.resume else None
             if state is not None:
                 settings = resumed_settings(settings, given, state)
@@ -1634,16 +1666,26 @@ def main(argv: Optional[list[str]] = None) -> int:
         name = "SIGTERM" if isinstance(stop, Terminated) else "SIGINT"
         print(f"mhrl.py: interrupted ({name}); the last checkpoint and log rows are intact", file=sys.stderr)
         return 143 if isinstance(stop, Terminated) else 130
+    except BrokenPipeError:  # stdout's reader has gone (`| head`): stop quietly, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
+        return 141
     finally:
         restore_sigterm()
+
+
+EVAL_TAKES = {"eval", "eval_episodes", "seed", "episodes", "vector", "threads", "precision"}
 
 
 def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
     state = load_checkpoint(settings.eval)
     saved = settings_from_checkpoint(state)
+    ignored = sorted(given - EVAL_TAKES)
+    if ignored:  # the checkpoint's own settings make the agent: say so rather than ignore the flag
+        takes = ", ".join("--" + n.replace("_", "-") for n in sorted(EVAL_TAKES - {"eval"}))
+        raise UsageError(f"--{ignored[0].replace('_', '-')} does nothing with --eval, which evaluates the "
+                         f"checkpoint as saved (it takes {takes})")
     saved = dataclasses.replace(saved, eval_episodes=settings.eval_episodes, seed=settings.seed,
-                                episodes=settings.episodes if "episodes" in given else saved.episodes,
-                                vector=settings.vector if "vector" in given else saved.vector)
+                                **{n: getattr(settings, n) for n in ("episodes", "vector", "precision") if n in given})
     trainer = Trainer(saved)
     try:
         restore(trainer, state, settings.eval, training=False)
@@ -1671,38 +1713,42 @@ def count_update_flops(trainer: Trainer) -> float:
     return counter.get_total_flops()
 
 
-def benchmark(settings: Settings) -> int:
-    """One epoch per env at the given settings; the figures are the CSV's timing columns. With
-    --precision auto, each env is timed in fp32 and, where the CPU has AMX-BF16, in bf16 too."""
+def benchmark(settings: Settings, given: set[str] = frozenset()) -> int:
+    """One epoch per env at the given settings (a preset's schedule is that env family's); the
+    figures are the CSV's timing columns. With --precision auto, each env is timed in fp32 and,
+    where the CPU has AMX-BF16, in bf16 too."""
     if settings.precision == "auto":  # both where bf16 is fast: the figures that AUTO_PICKS_BF16 weighs
         precisions = ["fp32", "bf16"] if cpu_has_amx_bf16() else ["fp32"]
     else:
         precisions = [settings.precision]
-    lines = []
-    for env_id in settings.benchmark.split(","):
-        for precision in precisions:
-            s = dataclasses.replace(settings, env=env_id.strip(), epochs=1, benchmark="", log="", save="",
-                                    precision=precision)
-            trainer = Trainer(s)
-            try:
-                row = trainer.train()[-1]
-                gflop = count_update_flops(trainer) / 1e9
-            finally:
-                trainer.close()
-            lines.append(f"{s.env:34s} {precision:>5s} {row['epoch_seconds']:7.1f} {row['collect_seconds']:7.1f} "
-                         f"{row['update_seconds']:7.1f} {row['eval_seconds']:6.1f} "
-                         f"{row['env_steps'] / row['collect_seconds']:8.0f} "
-                         f"{row['updates'] / row['update_seconds']:7.2f} {1000 * row['update_seconds'] / row['updates']:7.1f} "
-                         f"{gflop:6.2f} {gflop * row['updates'] / row['update_seconds']:7.1f}")
+    # Every env's settings first, so that a wrong one is refused before any epoch runs.
+    runs = [apply_preset(dataclasses.replace(settings, env=env_id.strip(), epochs=1, benchmark="", log="",
+                                             save="", precision=precision), given)
+            for env_id in settings.benchmark.split(",") for precision in precisions]
+    lines, schedules = [], {}
+    for s in runs:
+        trainer = Trainer(s)
+        try:
+            row = trainer.train()[-1]
+            gflop = count_update_flops(trainer) / 1e9
+        finally:
+            trainer.close()
+        schedules[s.env] = (f"{s.cycles} cycles x {s.episodes} episodes x {s.updates} updates of {s.batch_size}, "
+                            f"{s.eval_episodes} eval episodes")
+        lines.append(f"{s.env:34s} {s.precision:>5s} {row['epoch_seconds']:7.1f} {row['collect_seconds']:7.1f} "
+                     f"{row['update_seconds']:7.1f} {row['eval_seconds']:6.1f} "
+                     f"{row['env_steps'] / row['collect_seconds']:8.0f} "
+                     f"{row['updates'] / row['update_seconds']:7.2f} {1000 * row['update_seconds'] / row['updates']:7.1f} "
+                     f"{gflop:6.2f} {gflop * row['updates'] / row['update_seconds']:7.1f}")
     print(f"\nbenchmark: --agent {settings.agent} --worker {settings.worker} --hops {settings.hops} "
-          f"--reg {settings.lam:g} --batch-size {settings.batch_size}, {settings.cycles} cycles x {settings.episodes} "
-          f"episodes x {settings.updates} updates, {settings.eval_episodes} eval episodes, "
-          f"{update_threads(settings)} torch threads" + ("" if cpu_has_amx_bf16() else "; no AMX-BF16 here: fp32 only"))
+          f"--reg {settings.lam:g}, {settings.preset} preset, {update_threads(settings)} torch threads"
+          + ("" if cpu_has_amx_bf16() else "; no AMX-BF16 here: fp32 only"))
+    for env, schedule in schedules.items():
+        print(f"  {env}: {schedule}")
     print(f"{'env':34s} {'prec':>5s} {'epoch s':>7s} {'collect':>7s} {'update':>7s} {'eval':>6s} {'steps/s':>8s} "
           f"{'upd/s':>7s} {'ms/upd':>7s} {'GFLOP/u':>6s} {'GFLOPS':>7s}")
     print("\n".join(lines))
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

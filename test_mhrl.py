@@ -994,6 +994,26 @@ def test_a_flag_on_the_command_line_counts_as_given_even_at_its_default_value(tm
     assert rc == 0 and asked["envs"] == 20, err
 
 
+def test_a_reader_that_stops_reading_ends_the_run_quietly_with_exit_code_141(tmp_path):
+    """`python mhrl.py ... | head -1`: no BrokenPipeError traceback, the exit status of SIGPIPE."""
+    run = subprocess.Popen([sys.executable, os.path.join(HERE, "mhrl.py"), "--env", "PointMaze_Medium_Diverse_GR-v3",
+                            *TINY, "--epochs", "200", "--cycles", "1", "--eval-episodes", "1"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
+    assert run.stdout.readline().startswith(b"mhrl: PointMaze")
+    run.stdout.close()  # as head does after its line
+    _, err = run.communicate(timeout=300)
+    assert run.returncode == 141 and err == b"", err.decode()
+
+
+def test_eval_refuses_a_flag_it_would_ignore_and_takes_the_precision_it_is_given(capsys, finished_run):
+    checkpoint, _ = finished_run
+    rc, _, err = run_main(capsys, ["--eval", str(checkpoint), "--hidden", "16", "--threads", "1"])
+    assert rc == 2 and one_error_line(err).startswith("mhrl.py: error: --hidden does nothing with --eval"), err
+    rc, out, err = run_main(capsys, ["--eval", str(checkpoint), "--precision", "bf16", "--eval-episodes", "2",
+                                     "--threads", "1"])
+    assert rc == 0 and "success rate" in out, err
+
+
 # --------------------------------------------------------------------------------------------------
 # 10. Bad input: one line on stderr, exit code 2
 # --------------------------------------------------------------------------------------------------
@@ -1500,6 +1520,45 @@ def test_the_log_and_checkpoint_record_the_precision_used_and_a_resume_keeps_it(
     assert [row["precision"] for row in read_csv(log2)] == ["bf16", "bf16"]
 
 
+LAPTOP_FOR_TESTS = {"PointMaze": {"cycles": 2, "episodes": 2, "updates": 3, "batch_size": 32, "eval_episodes": 2,
+                                   "vector": "sync"}}
+
+
+def test_a_preset_fills_the_schedule_flags_not_given_and_the_log_and_checkpoint_record_it(tmp_path, capsys,
+                                                                                          monkeypatch):
+    monkeypatch.setitem(mhrl.PRESETS, "laptop", LAPTOP_FOR_TESTS)
+    log, checkpoint = tmp_path / "run.csv", tmp_path / "run.pt"
+    rc, out, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--preset", "laptop", "--updates", "4",
+                                   "--epochs", "1", "--hidden", "32", "--threads", "1", "--precision", "fp32",
+                                   "--log", str(log), "--save", str(checkpoint)])
+    assert rc == 0 and "laptop preset" in out and "2 cycles x (2 episodes, 4 updates of 32)" in out
+    row = read_csv(log)[0]
+    assert row["preset"] == "laptop" and int(row["updates"]) == 2 * 4 and int(row["env_steps"]) == 2 * 2 * 600  # 600 steps an episode
+    saved = torch.load(checkpoint, weights_only=True)["settings"]
+    assert (saved["preset"], saved["cycles"], saved["updates"], saved["batch_size"]) == ("laptop", 2, 4, 32)
+    assert saved["lr"] == mhrl.Settings().lr and saved["hidden"] == 32  # the maths is the flags', not the preset's
+    rc, _, err = run_main(capsys, ["--resume", str(checkpoint), "--preset", "paper"])
+    assert rc == 2 and "--preset differs from the run being resumed" in err
+    rc, _, _ = run_main(capsys, ["--resume", str(checkpoint), "--epochs", "2"])  # keeps the run's schedule
+    assert rc == 0 and [(r["preset"], r["updates"]) for r in read_csv(log)] == [("laptop", "8"), ("laptop", "16")]
+    rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", "--preset", "laptop", "--epochs", "1"])
+    assert rc == 2 and err.count("\n") == 1 and "--preset laptop has schedules for PointMaze, not for 'FetchPush-v4'" in err
+
+
+def test_the_presets_set_only_schedule_flags_the_same_ones_for_every_env_family_and_paper_is_the_defaults():
+    schedule = {"cycles", "episodes", "updates", "batch_size", "eval_episodes", "vector"}
+    assert mhrl.PRESET_SETTINGS == schedule  # never a setting of the method's maths
+    assert mhrl.apply_preset(mhrl.Settings(preset="paper"), set()) == mhrl.Settings(preset="paper")
+    for name, families in mhrl.PRESETS.items():
+        for family, values in families.items():
+            assert set(values) == schedule, (name, family)
+            env = {"Fetch": "FetchPush-v4", "PointMaze": "PointMaze_Medium_Diverse_GR-v3"}[family]
+            s = mhrl.apply_preset(mhrl.Settings(env=env, preset=name), {"updates"})
+            mhrl.check_settings(s)
+            assert s.updates == mhrl.Settings().updates  # given: not the preset's
+            assert all(getattr(s, k) == v for k, v in values.items() if k != "updates")
+
+
 def test_minutes_stops_at_the_first_epoch_end_after_the_limit_and_a_resume_trains_on(tmp_path, capsys):
     log, checkpoint = tmp_path / "run.csv", tmp_path / "run.pt"
     args = ["--env", "PointMaze_Medium_Diverse_GR-v3", "--epochs", "5", *TINY, "--log", str(log),
@@ -1601,8 +1660,11 @@ def test_the_log_has_the_planners_diagnostics_for_hier_and_leaves_them_empty_for
             assert 0 <= float(row["success_rate_flat_acting"]) <= 1
         else:
             assert all(row[k] == "" for k in diagnostics)
-        assert float(row["action_penalty"]) >= 0  # the penalty part of worker_loss, for both agents
-        assert float(row["action_penalty"]) <= float(row["worker_loss"]) + 50
+        # The penalty part of worker_loss, for both agents: weight * mean((a / max_action)^2) lies in
+        # [0, weight] (tanh actions), and the rest of worker_loss, mean(-Q) = a mean MRN distance, is >= 0.
+        penalty = float(row["action_penalty"])
+        assert 0 <= penalty <= mhrl.Settings().action_penalty
+        assert penalty <= float(row["worker_loss"]) + 1e-6
 
 
 # --------------------------------------------------------------------------------------------------
