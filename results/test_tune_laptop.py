@@ -104,6 +104,7 @@ def test_study_runs_end_to_end_and_leaves_no_process_behind(tmp_path):
     assert f"winner: {winner['label']}\n" in best
     assert tune_laptop.shlex.join(tune_laptop.schedule_flags(winner)) in best
     assert "--eval-episodes 100" in best  # the measurement that decides, after the study
+    assert "figure: " in done.stdout and os.path.getsize(str(out) + ".png") > 0
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="process groups and /proc")

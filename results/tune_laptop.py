@@ -4,6 +4,7 @@
     python results/tune_laptop.py --env FetchPush-v4 --agent hier --minutes 30 --samples 12
     python results/tune_laptop.py --env PointMaze_Medium_Diverse_GR-v3 --agent hier --minutes 30 --samples 12
     python results/tune_laptop.py --env FetchPush-v4 --agent hier --dry-run      # the trials, not run
+    python results/tune_laptop.py --replot results/tune_laptop/fetchpush_hier    # its figure, again
 
 Which schedule gives the most success after M minutes of wall clock on two CPU cores? Each trial
 trains one mhrl.py run (`--agent hier --worker small --reg 1`, or `--agent flat --worker small`)
@@ -22,8 +23,9 @@ and stops a trial whose success there is below the median of the trials that rea
 a stopped trial's mhrl.py and its env processes get SIGTERM, then SIGKILL after a few seconds.
 
 Written to --out: search_space.json (space, trials, ASHA settings, the command), trials/<label>/
-(each trial's command, log.csv, output and how it ended), trials.csv (one row per trial) and
-best.txt (the winner's flags and the commands to run and measure it). Checkpoints hold the replay
+(each trial's command, log.csv, output and how it ended), trials.csv (one row per trial),
+best.txt (the winner's flags and the commands to run and measure it) and, beside the folder,
+<out>.png (every trial's success against minutes). Checkpoints hold the replay
 buffer, so they go to --runs-dir, outside the work tree.
 """
 from __future__ import annotations
@@ -407,6 +409,53 @@ def print_summary(study: dict, rows: list[dict], best: dict | None) -> None:
     print(f"written: {os.path.join(study['out'], 'trials.csv')}, best.txt, search_space.json")
 
 
+def plot_study(out: str) -> str:
+    """<out>.png: every trial's success against wall-clock minutes (its log's rows within the
+    budget), the winner drawn thick, trials ASHA stopped thin, the milestones dotted, the zero-action
+    chance level of the env (results/stats.py) dashed. Returns the figure's path."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    sys.path.insert(0, RESULTS)
+    import stats
+    with open(os.path.join(out, "search_space.json")) as f:
+        record = json.load(f)
+    with open(os.path.join(out, "trials.csv"), newline="") as f:
+        rows = {r["label"]: r for r in csv.DictReader(f)}
+    winner = choose_best(list(rows.values()))
+    budget = record["fixed"]["minutes"]
+    figure, axis = plt.subplots(figsize=(8, 4.8))
+    for trial in record["trials"]:
+        log = [r for r in read_rows(os.path.join(out, "trials", trial["label"], "log.csv"))
+               if float(r["wall_seconds"]) <= 60 * budget]
+        if not log:
+            continue
+        minutes = [float(r["wall_seconds"]) / 60 for r in log]
+        success = [float(r["success_rate"]) for r in log]
+        best = winner is not None and trial["label"] == winner["label"]
+        stopped = rows.get(trial["label"], {}).get("stopped_by_asha") == "True"
+        label = (f"{trial['label']}: {trial['episodes']} ep, {trial['cycles']} cyc, {trial['updates']} upd, "
+                 f"batch {trial['batch_size']}" + (" (winner)" if best else " (stopped)" if stopped else ""))
+        axis.plot(minutes, success, marker="o", ms=3 if not best else 5, lw=3 if best else 0.8 if stopped else 1.6,
+                  alpha=1 if best or not stopped else 0.6, label=label, zorder=3 if best else 2)
+    for milestone in record["asha"]["rungs"]:
+        axis.axvline(milestone, color="0.6", ls=":", lw=1)
+    chance = stats.CHANCE.get(record["env"])
+    if chance is not None:
+        axis.axhline(chance, color="0.3", ls="--", lw=1, label=f"chance, zero action ({chance:g})")
+    axis.set_xlim(0, budget * 1.02)
+    axis.set_xlabel("wall-clock minutes of training (one torch thread, two trials side by side)")
+    axis.set_ylabel("success rate (evaluation of the epoch)")
+    axis.set_title(f"{record['env']}, {record['agent']} agent: schedules within {budget:g} min "
+                   f"(ASHA milestones dotted)", fontsize=10)
+    axis.legend(fontsize=6.5, loc="upper left", ncol=1)
+    figure.tight_layout()
+    path = out.rstrip("/") + ".png"
+    figure.savefig(path, dpi=130)
+    plt.close(figure)
+    return path
+
+
 # --- main ---------------------------------------------------------------------------------------------
 def parse_args(argv: list[str] | None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
@@ -434,6 +483,8 @@ def parse_args(argv: list[str] | None):
                         help="Ray cluster (host:port, 'auto'); default: a new local instance. Several nodes need "
                              "--out and --runs-dir on a folder every node mounts")
     parser.add_argument("--dry-run", action="store_true", help="print the trials and their commands; run nothing")
+    parser.add_argument("--replot", metavar="FOLDER", default=None,
+                        help="redraw the figure <FOLDER>.png of a finished study from its files; run nothing")
     args = parser.parse_args(argv)
     if args.minutes <= 0 or args.samples < 1:
         parser.error("--minutes must be > 0 and --samples at least 1")
@@ -464,6 +515,9 @@ def load_space(args) -> tuple[dict, list[dict]]:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.replot:
+        print(f"written: {plot_study(os.path.abspath(args.replot))}")
+        return 0
     space, references = load_space(args)
     trials = choose_trials(space, references, args.samples, args.seed)
     name = f"{args.env.split('-')[0].lower()}_{args.agent}"
@@ -549,6 +603,10 @@ def main(argv: list[str] | None = None) -> int:
     with open(os.path.join(out, "best.txt"), "w") as f:
         f.write(best_text(study, best))
     print_summary(study, rows, best)
+    try:  # the study's files are written; a figure that fails must not lose them
+        print(f"figure: {plot_study(out)}")
+    except Exception as error:  # noqa: BLE001
+        print(f"tune_laptop.py: no figure ({type(error).__name__}: {error}); redraw with --replot {out}", file=sys.stderr)
     return 0 if best else 1
 
 
