@@ -98,7 +98,7 @@ class Settings:
     minutes: float = setting(0.0, "stop at the first epoch end after this many minutes of training in this "
                              "invocation, checkpoint and log written (0: no limit; --resume trains on)")
     precision: str = setting("auto", "bf16: hidden layers' matrix products in bf16, heads, losses, optimiser in fp32; "
-                             "auto: fp32 until results/precision_ab shows bf16 learns as well, then bf16 on AMX CPUs",
+                             "auto: bf16 where the CPU has AMX-BF16 (results/precision_ab: it learns as fp32 does), else fp32",
                              ["auto", "fp32", "bf16"])
     vector: str = setting("auto", "vector env: sync (in this process), shards (a process per core), async "
                           "(Gymnasium's, a process per env); auto: shards when an env step costs > 0.3 ms",
@@ -1093,10 +1093,10 @@ def cpu_has_amx_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
         return False
 
 
-# Whether `auto` may pick bf16 on an AMX CPU: only once the A/B of results/precision_ab.py (3 seeds per
-# precision on FetchPush and on PointMaze) shows that bf16 learns as fp32 does. results/README.md,
-# "Precision", says where that study stands; until it is complete, auto means fp32 everywhere.
-AUTO_PICKS_BF16 = False
+# Whether `auto` may pick bf16 on an AMX CPU: yes, because the A/B of results/precision_ab.py (3 seeds per
+# precision on FetchPush and on PointMaze) did not show bf16 learning worse on any task or score
+# (results/README.md, "Precision", has the table and the rule).
+AUTO_PICKS_BF16 = True
 
 
 def resolve_precision(precision: str) -> str:

@@ -1680,7 +1680,8 @@ def test_the_log_has_the_planners_diagnostics_for_hier_and_leaves_them_empty_for
 # three times slower per update, too slow for this suite.
 LEARNING_RUN = ["--env", "PointMaze_UMaze-v3", "--agent", "flat", "--worker", "capable", "--hidden", "64",
                 "--capable-hidden", "64", "--epochs", "3", "--cycles", "20", "--episodes", "1", "--updates", "40",
-                "--batch-size", "256", "--rho", "0.2", "--eval-episodes", "20", "--threads", "1", "--seed", "1"]
+                "--batch-size", "256", "--rho", "0.2", "--eval-episodes", "20", "--threads", "1", "--seed", "1",
+                "--precision", "fp32"]  # the numbers above, on any CPU (auto is bf16 where there is AMX)
 
 
 def test_agent_learns_to_reach_goals_in_a_small_maze(tmp_path, capsys):
