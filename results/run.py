@@ -14,7 +14,9 @@ log back and the runner writes it to its place beside the jobs file, so a cluste
 folder for the logs; to resume a job on another node than the one that saved its checkpoint, give
 --runs-dir a folder that every node mounts.
 
-A job whose log already has its --epochs rows is finished and is not run again; a job whose
+A job whose log already has its --epochs rows (or, for a job with --minutes M, M minutes of
+training in its wall_seconds column; each resume gets what is left) is finished and is not run
+again; a job whose
 checkpoint exists resumes from it (the same numbers as an uninterrupted run), so the runner can be
 started again after an interruption, or with more --epochs in the jobs file. A job that fails is
 reported with the last lines of its output and tried once more (again resuming if it saved a
@@ -24,10 +26,12 @@ edited while a batch runs.
 from __future__ import annotations
 
 import argparse
+import csv
 import ctypes
 import dataclasses
 import fcntl
 import hashlib
+import io
 import os
 import shlex
 import signal
@@ -58,6 +62,10 @@ class Job:
     def epochs(self) -> int | None:
         return int(self.flags[self.flags.index("--epochs") + 1]) if "--epochs" in self.flags else None
 
+    @property
+    def minutes(self) -> float | None:  # a wall-clock budget (mhrl.py --minutes), over all its resumes
+        return float(self.flags[self.flags.index("--minutes") + 1]) if "--minutes" in self.flags else None
+
 
 def read_jobs(path: str) -> list[Job]:
     jobs = []
@@ -75,9 +83,12 @@ def read_jobs(path: str) -> list[Job]:
 def mhrl_command(python: str, snapshot: str, job: Job, log: str, checkpoint: str) -> list[str]:
     """The one place that knows mhrl.py's rules for starting and resuming a run."""
     if os.path.exists(checkpoint):
-        # A resumed run keeps its settings; only --epochs, --log, --save and --threads may be given.
+        # A resumed run keeps its settings; only --epochs, --log, --save and --threads may be given,
+        # and --minutes, which counts this invocation only: a resume gets what the budget has left.
         epochs = ["--epochs", str(job.epochs)] if job.epochs else []
-        return [python, snapshot, "--resume", checkpoint, "--log", log, "--threads", "1", *epochs]
+        left = ([] if job.minutes is None else
+                ["--minutes", f"{max(job.minutes - trained_minutes(read_text(log)), 0.001):g}"])
+        return [python, snapshot, "--resume", checkpoint, "--log", log, "--threads", "1", *epochs, *left]
     # A fresh start: its log and checkpoint paths must be free (the task removes a stale log first).
     return [python, snapshot, *job.flags, "--log", log, "--save", checkpoint, "--threads", "1"]
 
@@ -94,9 +105,17 @@ def read_text(path: str) -> str | None:
         return None
 
 
+def trained_minutes(text: str | None) -> float:
+    """The run's training wall clock so far: its log's last wall_seconds, in minutes."""
+    rows = list(csv.DictReader(io.StringIO(text))) if text else []
+    return float(rows[-1]["wall_seconds"]) / 60 if rows else 0.0
+
+
 def finished(job: Job, log_text: str | None) -> bool:
-    """The log has every epoch the job asks for. (A job without --epochs is always resumed, which
-    for a finished checkpoint takes a few seconds.)"""
+    """The log has every epoch the job asks for, or, with --minutes, that many minutes of training.
+    (A job without either is always resumed, which for a finished checkpoint takes a few seconds.)"""
+    if job.minutes is not None and log_text and trained_minutes(log_text) >= job.minutes:
+        return True
     return job.epochs is not None and log_rows(log_text) >= job.epochs
 
 
@@ -195,15 +214,18 @@ class Status:
 
     def line(self) -> str:
         count = {s: sum(v == s for v in self.state.values()) for s in ("done", "running", "queued", "failed")}
-        total = sum(job.epochs or 0 for job in self.jobs)
-        done_epochs = sum(min(self.rows[job.name], job.epochs or 0) for job in self.jobs)
-        left = sum(max(0, (job.epochs or 0) - self.rows[job.name]) for job in self.jobs
+        by_epochs = [job for job in self.jobs if job.minutes is None]  # the others end by their clock
+        total = sum(job.epochs or 0 for job in by_epochs)
+        done_epochs = sum(min(self.rows[job.name], job.epochs or 0) for job in by_epochs)
+        left = sum(max(0, (job.epochs or 0) - self.rows[job.name]) for job in by_epochs
                    if self.state[job.name] in ("running", "queued"))
-        gained = sum(max(0, self.rows[n] - self.start_rows[n]) for n in self.rows)  # epochs run since the start
+        gained = sum(max(0, self.rows[j.name] - self.start_rows[j.name]) for j in by_epochs)  # since the start
         elapsed = time.monotonic() - self.start
         eta = duration(left * elapsed / gained) if gained and left else "0 min" if not left else "after the first epoch"
+        clocked = len(self.jobs) - len(by_epochs)
         return (f"{time.strftime('%H:%M')} | {count['done']}/{len(self.jobs)} done, {count['running']} running, "
-                f"{count['queued']} queued, {count['failed']} failed | epochs {done_epochs}/{total} | ETA {eta}")
+                f"{count['queued']} queued, {count['failed']} failed | epochs {done_epochs}/{total} | ETA {eta}"
+                + (f" | {clocked} jobs end by --minutes, not counted in the ETA" if clocked else ""))
 
     def show(self, force: bool = False) -> None:
         now = time.monotonic()

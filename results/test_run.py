@@ -1,8 +1,8 @@
 """results/run.py end to end on a local Ray instance, with tiny runs (well under a minute on two cores).
 
-One test, because each runner start brings up Ray (several seconds): a first batch of two jobs, then a
+One end-to-end test, because each runner start brings up Ray (several seconds): a first batch of two jobs, then a
 second batch that resumes one of them for one more epoch, skips the other one (finished), and meets
-a job with a bad flag, which must be reported with its last line of output and tried exactly twice.
+a job with a bad flag, which must be reported with its last line of output and tried exactly twice. And, without Ray, the rules for a job on a wall-clock budget (--minutes).
 """
 from __future__ import annotations
 
@@ -11,7 +11,12 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 RUNNER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "run.py")
+sys.path.insert(0, os.path.dirname(RUNNER))
+pytest.importorskip("ray")  # results/requirements.txt
+import run  # noqa: E402  (results/ is not a package)
 TINY = ("--env PointMaze_Medium_Diverse_GR-v3 --cycles 1 --episodes 2 --updates 1 --batch-size 8 "
         "--eval-episodes 2 --hidden 16 --vector sync --seed 0")
 
@@ -74,3 +79,16 @@ def test_runner_runs_resumes_skips_finished_jobs_and_retries_a_failed_one_once(t
     assert "0 queued, 1 failed" in out.splitlines()[-1]
     # Nothing of ours is left running: no training run, no Ray worker started from this folder.
     assert still_running(str(tmp_path)) == []
+
+
+def test_a_job_with_minutes_is_finished_by_its_clock_and_a_resume_gets_what_the_budget_has_left(tmp_path):
+    job = run.Job("x/seed0.csv", ["--env", "FetchPush-v4", "--minutes", "30", "--epochs", "1000"])
+    log = "epoch,wall_seconds\n1,600\n2,1200\n"  # 20 minutes trained
+    assert not run.finished(job, log) and run.finished(job, log + "3,1805\n")
+    (tmp_path / "run.csv").write_text(log)
+    (tmp_path / "run.pt").write_bytes(b"")
+    command = run.mhrl_command("python", "mhrl.py", job, str(tmp_path / "run.csv"), str(tmp_path / "run.pt"))
+    assert command[command.index("--minutes") + 1] == "10" and "--resume" in command
+    fresh = run.mhrl_command("python", "mhrl.py", job, str(tmp_path / "new.csv"), str(tmp_path / "new.pt"))
+    assert fresh[fresh.index("--minutes") + 1] == "30" and "--resume" not in fresh
+    assert "1 jobs end by --minutes" in run.Status([job], {job.name: 2}).line()

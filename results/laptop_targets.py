@@ -1,0 +1,69 @@
+"""The laptop preset's targets: what success the hierarchy and the flat agent reach within 30 minutes.
+
+    python results/run.py results/jobs_laptop_targets.txt --commit   # the runs (two at a time, one thread each)
+    python results/laptop_targets.py                                 # the table of results/README.md
+
+Each run of results/jobs_laptop_targets.txt trains at `--preset laptop` for `--minutes 30` of wall
+clock (two runs side by side on two cores) and evaluates 100 episodes after every epoch. A run's
+score is the success of its last evaluation within the budget: the last log row whose wall_seconds
+is at most 60 x 30 (--minutes stops at the first epoch end *after* 30 minutes; that row stays in the
+log but does not count). Per env and method the table gives every seed's score and when it was
+measured, the mean (the targets are stated on the mean: >= 0.5, stretch 0.8) and the rliable IQM with
+its 95% interval, and the verdict of the rule of results/README.md on "hierarchy > flat".
+"""
+from __future__ import annotations
+
+import glob
+import os
+
+import numpy as np
+
+import stats
+
+BUDGET_MINUTES = 30.0
+TARGET, STRETCH = 0.5, 0.8
+
+
+def score(run: dict[str, np.ndarray], minutes: float = BUDGET_MINUTES) -> tuple[float, float, int] | None:
+    """(success, minutes, env steps) of the last evaluation within the budget; None if there is none."""
+    within = np.flatnonzero(run["wall_seconds"] <= 60 * minutes)
+    if not len(within):
+        return None
+    i = within[-1]
+    return float(run["success_rate"][i]), float(run["wall_seconds"][i] / 60), int(run["env_steps"][i])
+
+
+def table(folder: str) -> list[str]:
+    """Markdown rows for one env's folder (results/laptop_<env>/<method>/seed<k>.csv)."""
+    rows, scores = [], {}
+    for method, runs in stats.method_logs(folder).items():
+        measured = [s for s in (score(run) for run in runs) if s is not None]
+        if not measured:
+            continue
+        success = np.array([s[0] for s in measured])
+        scores[method] = success
+        iqm, low, high = stats.iqm_interval(success)
+        mean = success.mean()
+        met = "stretch met" if mean >= STRETCH else "met" if mean >= TARGET else "not met"
+        seeds = ", ".join(f"{s:.2f} ({m:.1f} min, {steps // 1000}k steps)" for s, m, steps in measured)
+        rows.append(f"| {stats.label(method)} | {len(measured)} | {seeds} | {mean:.3f} | "
+                    f"{iqm:.3f} [{low:.3f}, {high:.3f}] | {met} |")
+    header = ["| method | seeds | success at the last evaluation within 30 min, per seed | mean | IQM [95% CI] | "
+              f"target (mean >= {TARGET}) |", "|---|---|---|---|---|---|"]
+    if "hier_reg1" in scores and "flat" in scores and min(len(scores["hier_reg1"]), len(scores["flat"])) >= 3:
+        claim = stats.verdict(">", stats.iqm_interval(scores["hier_reg1"])[1:], stats.iqm_interval(scores["flat"])[1:])
+        rows.append(f"\n'Hierarchy > flat' within 30 minutes (the rule of results/README.md): **{claim}**")
+    return header + rows
+
+
+def main() -> None:
+    folders = sorted(f for f in glob.glob(os.path.join(stats.RESULTS, "laptop_*")) if os.path.isdir(f))
+    if not folders:
+        print("no runs yet: python results/run.py results/jobs_laptop_targets.txt --commit")
+    for folder in folders:
+        print(f"## {os.path.basename(folder)} ({stats.env_of(folder)}; chance {stats.CHANCE.get(stats.env_of(folder), 0):g})\n")
+        print("\n".join(table(folder)) + "\n")
+
+
+if __name__ == "__main__":
+    main()
