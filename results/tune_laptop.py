@@ -334,8 +334,8 @@ def summarise_trial(study: dict, trial: dict, stopped_at: float | None, error: s
         outcome = "error: " + error.strip().splitlines()[-1][:200]
     elif stopped_at is not None:
         outcome = f"stopped by ASHA at {stopped_at:.3g} min"
-    elif not status:
-        outcome = "not run"
+    elif not status:  # a trial ends by writing its status; an interrupted study may end it first
+        outcome = "stopped before the budget (the study was interrupted)" if rows else "not run"
     elif status["ended"] != "by itself":
         outcome = "stopped before the budget (the study was interrupted)"
     elif not in_budget:
@@ -424,7 +424,7 @@ def plot_study(out: str) -> str:
         rows = {r["label"]: r for r in csv.DictReader(f)}
     winner = choose_best(list(rows.values()))
     budget = record["fixed"]["minutes"]
-    figure, axis = plt.subplots(figsize=(8, 4.8))
+    figure, axis = plt.subplots(figsize=(11, 4.8))
     for trial in record["trials"]:
         log = [r for r in read_rows(os.path.join(out, "trials", trial["label"], "log.csv"))
                if float(r["wall_seconds"]) <= 60 * budget]
@@ -448,7 +448,7 @@ def plot_study(out: str) -> str:
     axis.set_ylabel("success rate (evaluation of the epoch)")
     axis.set_title(f"{record['env']}, {record['agent']} agent: schedules within {budget:g} min "
                    f"(ASHA milestones dotted)", fontsize=10)
-    axis.legend(fontsize=6.5, loc="upper left", ncol=1)
+    axis.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)  # beside the curves
     figure.tight_layout()
     path = out.rstrip("/") + ".png"
     figure.savefig(path, dpi=130)
