@@ -1638,6 +1638,10 @@ def main(argv: Optional[list[str]] = None) -> int:
             if state is not None:
                 settings = resumed_settings(settings, given, state)
             settings = claim_run_files(settings, state, held)
+            if settings.precision == "bf16" and not cpu_has_amx_bf16():
+                print("mhrl.py: warning: bf16 products on a CPU without AMX-BF16 run about 50x slower than fp32"
+                      + (" (the resumed run used bf16: give --precision fp32 to switch)" if state else ""),
+                      file=sys.stderr)
             trainer = Trainer(settings)
             try:
                 if state is not None:

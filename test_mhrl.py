@@ -1515,8 +1515,8 @@ def test_the_log_and_checkpoint_record_the_precision_used_and_a_resume_keeps_it(
     rc, out, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--epochs", "1", *TINY,
                                    "--precision", "bf16", "--log", str(log2), "--save", str(checkpoint2)])
     assert rc == 0 and "bf16 products" in out
-    rc, out, _ = run_main(capsys, ["--resume", str(checkpoint2), "--epochs", "2"])
-    assert rc == 0
+    rc, out, err = run_main(capsys, ["--resume", str(checkpoint2), "--epochs", "2"])
+    assert rc == 0 and "without AMX-BF16 run about 50x slower" in err and "--precision fp32 to switch" in err
     assert [row["precision"] for row in read_csv(log2)] == ["bf16", "bf16"]
 
 
