@@ -1594,7 +1594,10 @@ def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
 PRESET_SETTINGS = {"cycles", "episodes", "updates", "batch_size", "eval_episodes", "vector"}
 PRESETS: dict[str, dict[str, dict]] = {
     "paper": {},
-    "laptop": {},
+    # PointMaze: the study's winner (results/tune_laptop/pointmaze_medium_diverse_gr_hier). Fetch has none:
+    # no schedule of its study left chance within 30 minutes (results/README.md).
+    "laptop": {"PointMaze": {"cycles": 10, "episodes": 2, "updates": 40, "batch_size": 256, "eval_episodes": 20,
+                             "vector": "sync"}},
 }
 
 
@@ -1610,7 +1613,7 @@ def apply_preset(s: Settings, given: set[str]) -> Settings:
     if env_family(s.env) not in schedules:
         studied = ", ".join(schedules) or "no env yet"
         raise UsageError(f"--preset {s.preset} has schedules for {studied}, not for '{s.env}': "
-                         "use --preset paper, or give the schedule flags")
+                         "use --preset paper, or give the schedule flags (results/README.md says why)")
     return dataclasses.replace(s, **{k: v for k, v in schedules[env_family(s.env)].items() if k not in given})
 
 
