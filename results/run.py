@@ -273,9 +273,11 @@ def main(argv: list[str] | None = None) -> int:
     if not todo:
         return 0
 
-    address = args.address or os.environ.get("RAY_ADDRESS", "")
+    # A new local instance unless told otherwise: ray.init() with no address would join whatever
+    # instance /tmp/ray last recorded, even one that has died since (it then waits, and fails).
+    address = args.address or os.environ.get("RAY_ADDRESS", "") or "local"
     # include_dashboard only matters when ray.init starts a local instance; Ray Client takes no such option.
-    ray.init(address=args.address, **({} if address.startswith("ray://") else {"include_dashboard": args.dashboard}))
+    ray.init(address=address, **({} if address.startswith("ray://") else {"include_dashboard": args.dashboard}))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # kill PID: stop as on Ctrl-C
     print(f"Ray: {int(ray.cluster_resources().get('CPU', 0))} CPUs, so as many runs at a time", flush=True)
     source_ref = ray.put(source)
