@@ -224,8 +224,9 @@ class Status:
         eta = duration(left * elapsed / gained) if gained and left else "0 min" if not left else "after the first epoch"
         clocked = len(self.jobs) - len(by_epochs)
         return (f"{time.strftime('%H:%M')} | {count['done']}/{len(self.jobs)} done, {count['running']} running, "
-                f"{count['queued']} queued, {count['failed']} failed | epochs {done_epochs}/{total} | ETA {eta}"
-                + (f" | {clocked} jobs end by --minutes, not counted in the ETA" if clocked else ""))
+                f"{count['queued']} queued, {count['failed']} failed"
+                + (f" | epochs {done_epochs}/{total} | ETA {eta}" if by_epochs else "")
+                + (f" | {clocked} jobs end by --minutes" + (", not counted in the ETA" if by_epochs else "") if clocked else ""))
 
     def show(self, force: bool = False) -> None:
         now = time.monotonic()

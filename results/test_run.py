@@ -91,4 +91,5 @@ def test_a_job_with_minutes_is_finished_by_its_clock_and_a_resume_gets_what_the_
     assert command[command.index("--minutes") + 1] == "10" and "--resume" in command
     fresh = run.mhrl_command("python", "mhrl.py", job, str(tmp_path / "new.csv"), str(tmp_path / "new.pt"))
     assert fresh[fresh.index("--minutes") + 1] == "30" and "--resume" not in fresh
-    assert "1 jobs end by --minutes" in run.Status([job], {job.name: 2}).line()
+    line = run.Status([job], {job.name: 2}).line()
+    assert "1 jobs end by --minutes" in line and "ETA" not in line  # no epoch count to make one from
