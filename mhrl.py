@@ -66,7 +66,7 @@ class Settings:
     seed: int = setting(0, "seed of every random number the run draws")
     # Schedule
     preset: str = setting("paper", "paper: the authors' schedule, the defaults of the flags below; laptop: the schedule "
-                          "results/tune_laptop.py chose for two CPU cores (Fetch, PointMaze); flags given override it",
+                          "results/tune_laptop.py chose for two CPU cores (PointMaze only); flags given override it",
                           ["paper", "laptop"])
     epochs: int = setting(100, "training epochs (an evaluation and a checkpoint after each)")
     cycles: int = setting(50, "cycles per epoch: collect, then update")
@@ -1588,8 +1588,8 @@ def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
 
 # --- Presets: schedules, never the method's maths ---------------------------------------------------
 # 'paper' is the authors' schedule, the flags' own defaults. 'laptop' is the schedule that
-# results/tune_laptop.py measured to learn fastest in wall-clock minutes on two CPU cores, for each
-# env family it studied (results/README.md, "The laptop preset"). A preset sets only the flags of
+# results/tune_laptop.py chose by success per wall-clock minute on two CPU cores, for each env family
+# it found one for (results/README.md, "Choosing the laptop schedule"). A preset sets only the flags of
 # PRESET_SETTINGS, and only those not on the command line.
 PRESET_SETTINGS = {"cycles", "episodes", "updates", "batch_size", "eval_episodes", "vector"}
 PRESETS: dict[str, dict[str, dict]] = {
@@ -1611,8 +1611,7 @@ def apply_preset(s: Settings, given: set[str]) -> Settings:
         return s
     schedules = PRESETS[s.preset]
     if env_family(s.env) not in schedules:
-        studied = ", ".join(schedules) or "no env yet"
-        raise UsageError(f"--preset {s.preset} has schedules for {studied}, not for '{s.env}': "
+        raise UsageError(f"--preset {s.preset} has schedules for {', '.join(schedules)}, not for '{s.env}': "
                          "use --preset paper, or give the schedule flags (results/README.md says why)")
     return dataclasses.replace(s, **{k: v for k, v in schedules[env_family(s.env)].items() if k not in given})
 
@@ -1756,6 +1755,7 @@ def benchmark(settings: Settings, given: set[str] = frozenset()) -> int:
           f"{'upd/s':>7s} {'ms/upd':>7s} {'GFLOP/u':>6s} {'GFLOPS':>7s}")
     print("\n".join(lines))
     return 0
+
 
 if __name__ == "__main__":
     sys.exit(main())
