@@ -96,7 +96,8 @@ class Settings:
     # Machine and files
     threads: int = setting(0, "torch threads (0: every core this process may use; use 1 per run when running two)")
     minutes: float = setting(0.0, "stop at the first epoch end after this many minutes of training in this "
-                             "invocation, checkpoint and log written (0: no limit; --resume trains on)")
+                             "invocation (the log's wall_seconds), checkpoint and log written (0: no limit; "
+                             "--resume trains on)")
     precision: str = setting("auto", "bf16: hidden layers' matrix products in bf16, heads, losses, optimiser in fp32; "
                              "auto: bf16 where the CPU has AMX-BF16 (results/precision_ab: it learns as fp32 does), else fp32",
                              ["auto", "fp32", "bf16"])
@@ -1155,14 +1156,17 @@ def format_duration(seconds: float) -> str:
 class Progress:
     """Where the run is inside an epoch. On a terminal, a tqdm bar on stderr refreshed after every
     cycle; otherwise (nohup, CI, a pipe) a plain line on stdout at most once a minute. Also owns the
-    --minutes clock, which starts when training starts in this process."""
+    --minutes clock: the training time of this process, as the log's wall_seconds counts it (each
+    epoch from its start to the end of its evaluation; checkpoint and log writes not counted), so that
+    a run stopped by --minutes M always logs at least M more minutes of wall_seconds."""
 
     PLAIN_EVERY_SECONDS = 60.0
 
     def __init__(self, trainer: "Trainer"):
         self.trainer, self.s = trainer, trainer.s
-        self.started = self.epoch_started = time.perf_counter()
+        self.epoch_started = time.perf_counter()
         self.updates_at_epoch_start = trainer.updates
+        self.wall_seconds_at_start = trainer.wall_seconds
         self.epoch_seconds: list[float] = []
         self.last_plain_line = -math.inf
         s = self.s
@@ -1185,7 +1189,7 @@ class Progress:
         epoch_estimate = self.epoch_seconds[-1] if self.epoch_seconds else in_epoch / cycle * s.cycles
         run_eta = epoch_eta + (s.epochs - trainer.epoch - 1) * epoch_estimate
         if s.minutes:  # the run ends at the first epoch end after the limit
-            left = 60 * s.minutes - (now - self.started)
+            left = 60 * s.minutes - self.trained_seconds() - in_epoch
             run_eta = min(run_eta, epoch_eta + max(0.0, math.ceil((left - epoch_eta) / epoch_estimate)) * epoch_estimate)
         rate = (trainer.updates - self.updates_at_epoch_start) / max(in_epoch, 1e-9)
         shown = " ".join(f"{k.replace('_loss', '')} {float(losses[k]):.3g}"
@@ -1205,19 +1209,23 @@ class Progress:
             self.bar.clear()
         print(line, flush=True)
 
+    def trained_seconds(self) -> float:
+        return self.trainer.wall_seconds - self.wall_seconds_at_start
+
     def out_of_time(self) -> bool:
         """Called at each epoch end: starts the next epoch's clock and says whether to stop."""
         now = time.perf_counter()
         self.epoch_seconds.append(now - self.epoch_started)
         self.epoch_started, self.updates_at_epoch_start = now, self.trainer.updates
-        stop = bool(self.s.minutes) and now - self.started >= 60 * self.s.minutes and self.trainer.epoch < self.s.epochs
+        stop = (bool(self.s.minutes) and self.trained_seconds() >= 60 * self.s.minutes
+                and self.trainer.epoch < self.s.epochs)
         if self.bar is not None and not stop:
             self.bar.bar_format = f"epoch {self.trainer.epoch + 1}/{self.s.epochs} {{bar:12}} cycle {{n}}/{{total}}"
             self.bar.reset()
         if stop:
             self.close()
             print(f"mhrl: stopping after epoch {self.trainer.epoch}: --minutes {self.s.minutes:g} reached "
-                  f"({(now - self.started) / 60:.1f} min)" + (f"; continue with --resume {self.s.save}" if self.s.save else ""),
+                  f"({self.trained_seconds() / 60:.1f} min)" + (f"; continue with --resume {self.s.save}" if self.s.save else ""),
                   flush=True)
             return True
         return False

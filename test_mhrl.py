@@ -1588,7 +1588,7 @@ def test_progress_off_a_terminal_is_a_plain_line_at_most_once_a_minute_with_cycl
     monkeypatch.setattr(sys.stderr, "isatty", lambda: False, raising=False)
     trainer = type("FakeTrainer", (), {})()
     trainer.s = tiny_settings(env="FetchPush-v4", epochs=3, cycles=4, updates=10)
-    trainer.epoch, trainer.updates, trainer.env_steps = 0, 0, 0
+    trainer.epoch, trainer.updates, trainer.env_steps, trainer.wall_seconds = 0, 0, 0, 0.0
     progress = mhrl.Progress(trainer)
     capsys.readouterr()
     lines = []
@@ -1605,6 +1605,26 @@ def test_progress_off_a_terminal_is_a_plain_line_at_most_once_a_minute_with_cycl
     assert "critic 0.125" in first and "worker 2.5" in first
     assert "epoch ETA 1m15s" in first and "run ETA 4m35s" in first
     assert "cycle 4/4" in second and "epoch ETA 0m00s" in second and "run ETA 3m20s" in second
+
+
+def test_minutes_counts_the_training_clock_the_log_reports_not_the_time_between_epochs(capsys, monkeypatch):
+    # A resumed run (90 s logged before) given --minutes 1: it stops once its own epochs add 60 s of
+    # wall_seconds, however long the checkpoint writes between them take, so that the log (which
+    # results/run.py and results/laptop_targets.py read) always shows the budget spent.
+    clock = FakeClock()
+    monkeypatch.setattr(mhrl.time, "perf_counter", clock)
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: False, raising=False)
+    trainer = type("FakeTrainer", (), {})()
+    trainer.s = tiny_settings(epochs=10, minutes=1.0)
+    trainer.epoch, trainer.updates, trainer.env_steps, trainer.wall_seconds = 3, 0, 0, 90.0
+    progress = mhrl.Progress(trainer)
+    stops = []
+    for _ in range(3):  # epochs of 25 s of training, each followed by 20 s of writing files
+        trainer.epoch, trainer.wall_seconds = trainer.epoch + 1, trainer.wall_seconds + 25
+        clock.now += 45
+        stops.append(progress.out_of_time())
+    assert stops == [False, False, True]  # 50 s logged after two epochs (90 s of clock), 75 s after three
+    assert "stopping after epoch 6: --minutes 1 reached (1.2 min)" in capsys.readouterr().out
 
 
 def test_acting_flat_makes_a_hierarchical_agent_act_as_the_flat_baseline():
