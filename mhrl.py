@@ -1637,7 +1637,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     try:
         with contextlib.ExitStack() as held:  # the locks on the run's files, released however main ends
             settings, given = parse_args(argv)
-            settings = apply_preset(settings, given)
+            if not settings.benchmark:  # a benchmark applies each of its envs' schedules itself
+                settings = apply_preset(settings, given)
             check_settings(settings)
             torch.set_num_threads(update_threads(settings))
             if settings.eval:

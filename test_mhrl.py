@@ -1545,6 +1545,16 @@ def test_a_preset_fills_the_schedule_flags_not_given_and_the_log_and_checkpoint_
     assert rc == 2 and err.count("\n") == 1 and "--preset laptop has schedules for PointMaze, not for 'FetchPush-v4'" in err
 
 
+def test_benchmark_applies_the_preset_of_each_env_it_times_not_of_the_default_env(capsys, monkeypatch):
+    # The default --env is FetchPush, which has no laptop schedule: the benchmark must not refuse a
+    # PointMaze benchmark for it, and must time PointMaze at PointMaze's schedule.
+    monkeypatch.setitem(mhrl.PRESETS, "laptop", LAPTOP_FOR_TESTS)
+    rc, out, err = run_main(capsys, ["--benchmark", "PointMaze_Medium_Diverse_GR-v3", "--preset", "laptop",
+                                     "--updates", "2", "--hidden", "32", "--threads", "1", "--precision", "fp32"])
+    assert rc == 0 and err == ""
+    assert "laptop preset" in out and "2 cycles x 2 episodes x 2 updates of 32, 2 eval episodes" in out
+
+
 def test_the_presets_set_only_schedule_flags_the_same_ones_for_every_env_family_and_paper_is_the_defaults():
     schedule = {"cycles", "episodes", "updates", "batch_size", "eval_episodes", "vector"}
     assert mhrl.PRESET_SETTINGS == schedule  # never a setting of the method's maths
