@@ -9,7 +9,9 @@ score is the success of its last evaluation within the budget: the last log row 
 is at most 60 x 30 (--minutes stops at the first epoch end *after* 30 minutes; that row stays in the
 log but does not count). Per env and method the table gives every seed's score and when it was
 measured, the mean (the targets are stated on the mean: >= 0.5, stretch 0.8) and the rliable IQM with
-its 95% interval, and the verdict of the rule of results/README.md on "hierarchy > flat".
+its 95% interval, and the verdict of the rule of results/README.md on "hierarchy > flat"; beside
+them, per seed, the mean over the evaluations of the budget's last third and the best evaluation,
+which show how steady the curve is where it is scored.
 """
 from __future__ import annotations
 
@@ -33,6 +35,15 @@ def score(run: dict[str, np.ndarray], minutes: float = BUDGET_MINUTES) -> tuple[
     return float(run["success_rate"][i]), float(run["wall_seconds"][i] / 60), int(run["env_steps"][i])
 
 
+def late_mean_and_best(run: dict[str, np.ndarray], minutes: float = BUDGET_MINUTES) -> tuple[float, float]:
+    """Mean success over the evaluations of the budget's last third, and the best one within it: how
+    steady the curve is where it is scored (a context for the score, not the score)."""
+    minute = run["wall_seconds"] / 60
+    within = run["success_rate"][minute <= minutes]
+    late = run["success_rate"][(minute > 2 * minutes / 3) & (minute <= minutes)]
+    return float(late.mean()) if len(late) else float("nan"), float(within.max()) if len(within) else float("nan")
+
+
 def table(folder: str) -> list[str]:
     """Markdown rows for one env's folder (results/laptop_<env>/<method>/seed<k>.csv)."""
     rows, scores = [], {}
@@ -46,10 +57,12 @@ def table(folder: str) -> list[str]:
         mean = success.mean()
         met = "stretch met" if mean >= STRETCH else "met" if mean >= TARGET else "not met"
         seeds = ", ".join(f"{s:.2f} ({m:.1f} min, {steps // 1000}k steps)" for s, m, steps in measured)
+        context = ", ".join(f"{late:.2f} / {best:.2f}" for late, best in map(late_mean_and_best, runs))
         rows.append(f"| {stats.label(method)} | {len(measured)} | {seeds} | {mean:.3f} | "
-                    f"{iqm:.3f} [{low:.3f}, {high:.3f}] | {met} |")
+                    f"{iqm:.3f} [{low:.3f}, {high:.3f}] | {met} | {context} |")
     header = ["| method | seeds | success at the last evaluation within 30 min, per seed | mean | IQM [95% CI] | "
-              f"target (mean >= {TARGET}) |", "|---|---|---|---|---|---|"]
+              f"target (mean >= {TARGET}) | per seed: mean over minutes 20-30 / best evaluation within 30 min |",
+              "|---|---|---|---|---|---|---|"]
     if "hier_reg1" in scores and "flat" in scores and min(len(scores["hier_reg1"]), len(scores["flat"])) >= 3:
         claim = stats.verdict(">", stats.iqm_interval(scores["hier_reg1"])[1:], stats.iqm_interval(scores["flat"])[1:])
         rows.append(f"\n'Hierarchy > flat' within 30 minutes (the rule of results/README.md): **{claim}**")

@@ -1,7 +1,7 @@
 """Figures for results/ from the CSV logs of mhrl.py runs.
 
     python results/plot.py curves results/exp1_pointmaze_small ...   # -> results/exp1_pointmaze_small.png, ...
-    python results/plot.py subgoals CHECKPOINT.pt results/pointmaze_subgoals.png
+    python results/plot.py subgoals CHECKPOINT.pt results/pointmaze_subgoals.png [--episodes 4 --measure 20]
 
 An experiment folder holds one sub-folder per method, each with one CSV per seed (seed0.csv, ...).
 Curves: success rate against env steps (left) and against wall-clock minutes (right), the line the
@@ -11,6 +11,7 @@ zero-action chance level.
 """
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 
@@ -36,7 +37,7 @@ def plot_curves(folder: str) -> str:
     chance = stats.CHANCE[stats.env_of(folder)]
     figure, (by_steps, by_minutes) = plt.subplots(1, 2, figsize=(11, 4.4), sharey=True)
     top, seeds = chance, set()
-    for i, (method, runs) in enumerate(stats.method_logs(folder).items()):
+    for i, (method, runs) in enumerate(stats.experiment_logs(folder).items()):
         length = stats.common_length(runs)
         curves = np.stack([run["success_rate"][:length] for run in runs])  # (seeds, epochs)
         iqm, low, high = stats.iqm_curve(curves)
@@ -72,11 +73,81 @@ def plot_curves(folder: str) -> str:
     return out
 
 
-def plot_subgoals(checkpoint: str, out: str, snapshots: int = 3, seed: int = 0) -> None:
-    """Top-down PointMaze: walls, the agent's path, and the decoded waypoints z_w^(1..N) at a few
-    time steps of one deterministic episode (the paper's Fig. 9), from a trained checkpoint."""
-    sys.path.insert(0, ROOT)
+def wall_cell(maze, point: np.ndarray) -> bool:
+    """Whether an (x, y) point of a PointMaze lies in a wall cell (or outside the maze)."""
+    i, j = maze.cell_xy_to_rowcol(point)
+    inside = 0 <= i < len(maze.maze_map) and 0 <= j < len(maze.maze_map[0])
+    return not inside or maze.maze_map[i][j] == 1
+
+
+def blocked(maze, start: np.ndarray, end: np.ndarray, samples: int = 64) -> bool:
+    """Whether the straight segment from start to end passes through a wall cell."""
+    return any(wall_cell(maze, start + f * (end - start)) for f in np.linspace(0.0, 1.0, samples))
+
+
+def subgoal_episode(trainer, seed: int) -> dict:
+    """One deterministic episode of a hierarchical agent: the path, the goal, and at every step the
+    decoded waypoints D(z_w^(1)), ..., D(z_w^(N)) (the last one is the worker's goal, Alg. 3)."""
     import torch
+    import mhrl
+
+    agent, env, s = trainer.agent, trainer.env, trainer.s
+    obs, _ = env.reset(seed=seed)
+    path, waypoints = [obs["achieved_goal"].copy()], []
+    with torch.no_grad():
+        for _ in range(trainer.info.horizon):
+            raw_state, raw_goal = obs["observation"][None], obs["desired_goal"][None]
+            state, goal = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
+            latent, _ = mhrl.refine_waypoints(agent.critic, agent.worker, agent.planner, agent.decoder,
+                                              state, goal, agent.quadrant(raw_state), s.hops)
+            decoded = [agent.decoder(z).clamp(-s.clip_normalised, s.clip_normalised)
+                       * agent.goal_norm.std + agent.goal_norm.mean for z in latent[1:]]
+            waypoints.append(np.concatenate([d.numpy() for d in decoded]))
+            obs, _, _, _, info = env.step(agent.act(raw_state, raw_goal)[0] * trainer.info.max_action)
+            path.append(obs["achieved_goal"].copy())
+    return {"path": np.array(path), "goal": obs["desired_goal"].copy(), "waypoints": np.array(waypoints),
+            "success": bool(info[trainer.info.success_key])}
+
+
+def wall_statistics(maze, episodes: list[dict]) -> dict:
+    """Over every step: when the straight line to the goal crosses a wall, how often is the worker's
+    subgoal D(z_w^(N)) reachable in a straight line (a subgoal at the goal never is), and how often does
+    a decoded waypoint lie inside a wall (against the share of the map that is wall)."""
+    behind_wall = reachable = steps = in_wall = points = 0
+    for episode in episodes:
+        for agent_xy, waypoints in zip(episode["path"][:-1], episode["waypoints"]):
+            steps += 1
+            points += len(waypoints)
+            in_wall += sum(wall_cell(maze, w) for w in waypoints)
+            if blocked(maze, agent_xy, episode["goal"]):
+                behind_wall += 1
+                reachable += not blocked(maze, agent_xy, waypoints[-1])
+    cells = [cell == 1 for row in maze.maze_map for cell in row]  # a point drawn uniformly over the map: this share in walls
+    return {"episodes": len(episodes), "success": np.mean([e["success"] for e in episodes]), "steps": steps,
+            "map_in_walls": float(np.mean(cells)),
+            "goal_behind_wall": behind_wall / steps, "subgoal_reachable_when_goal_behind_wall":
+            reachable / behind_wall if behind_wall else float("nan"), "waypoints_in_walls": in_wall / points}
+
+
+def draw_maze(axis, maze) -> None:
+    scale = maze.maze_size_scaling
+    for i, row in enumerate(maze.maze_map):
+        for j, cell in enumerate(row):
+            if cell == 1:
+                x, y = maze.cell_rowcol_to_xy(np.array([i, j]))
+                axis.add_patch(plt.Rectangle((x - scale / 2, y - scale / 2), scale, scale, color="0.35"))
+    axis.set_aspect("equal")
+    axis.set_xlim(-maze.x_map_center, maze.x_map_center)
+    axis.set_ylim(-maze.y_map_center, maze.y_map_center)
+    axis.set_xticks([])
+    axis.set_yticks([])
+
+
+def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 20, snapshots: int = 3) -> None:
+    """Top-down PointMaze (the paper's Fig. 9) from a trained checkpoint: for `episodes` deterministic
+    episodes (reset seeds 0, 1, ...), a row of `snapshots` time steps with the walls, the path so far and
+    the decoded waypoints; and, over `measure` episodes, the wall statistics printed and in the title."""
+    sys.path.insert(0, ROOT)
     import mhrl
 
     state = mhrl.load_checkpoint(checkpoint)
@@ -85,60 +156,54 @@ def plot_subgoals(checkpoint: str, out: str, snapshots: int = 3, seed: int = 0) 
         raise SystemExit("subgoals: the checkpoint is of a flat agent, which proposes no subgoals")
     trainer = mhrl.Trainer(settings)
     trainer.agent.load_state_dict(state["agent"])
-    agent, env = trainer.agent, trainer.env
-    maze = env.unwrapped.maze
+    maze = trainer.env.unwrapped.maze
     if maze is None:
         raise SystemExit("subgoals: needs a maze env")
+    runs = [subgoal_episode(trainer, seed) for seed in range(max(episodes, measure))]
+    measured = wall_statistics(maze, runs[:measure])
+    print(f"{checkpoint}: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                                        for k, v in measured.items()))
 
-    obs, _ = env.reset(seed=seed)
-    path, waypoints_over_time = [obs["achieved_goal"].copy()], []
-    with torch.no_grad():
-        for _ in range(trainer.info.horizon):
-            raw_state, raw_goal = obs["observation"][None], obs["desired_goal"][None]
-            s, g = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
-            waypoints, _ = mhrl.refine_waypoints(agent.critic, agent.worker, agent.planner, agent.decoder,
-                                                 s, g, agent.quadrant(raw_state), settings.hops)
-            decoded = [agent.decoder(z).clamp(-settings.clip_normalised, settings.clip_normalised)
-                       * agent.goal_norm.std + agent.goal_norm.mean for z in waypoints[1:]]
-            waypoints_over_time.append(np.concatenate([d.numpy() for d in decoded]))
-            obs, _, _, _, info = env.step(agent.act(raw_state, raw_goal)[0] * trainer.info.max_action)
-            path.append(obs["achieved_goal"].copy())
-    path = np.array(path)
-    times = np.linspace(0, len(waypoints_over_time) - 1, snapshots + 2).astype(int)[1:-1]
-    figure, axes = plt.subplots(1, snapshots, figsize=(4 * snapshots, 4.2))
-    scale = maze.maze_size_scaling
-    for axis, t in zip(np.atleast_1d(axes), times):
-        for i, row in enumerate(maze.maze_map):
-            for j, cell in enumerate(row):
-                if cell == 1:
-                    x, y = (j + 0.5) * scale - maze.x_map_center, maze.y_map_center - (i + 0.5) * scale
-                    axis.add_patch(plt.Rectangle((x - scale / 2, y - scale / 2), scale, scale, color="0.35"))
-        axis.plot(path[:t + 1, 0], path[:t + 1, 1], color="tab:green", lw=1.5, label="path")
-        axis.scatter(*path[t], s=120, color="tab:green", edgecolor="k", zorder=3, label="agent")
-        axis.scatter(*obs["desired_goal"], s=180, marker="*", color="tab:red", edgecolor="k", zorder=3, label="goal")
-        for n, point in enumerate(waypoints_over_time[t]):
-            axis.scatter(*point, s=80, marker="D", zorder=3, label=f"waypoint {n + 1}",
-                         color=["tab:orange", "tab:blue", "tab:purple", "tab:brown"][n % 4], edgecolor="k")
-        axis.set_title(f"t = {t}")
-        axis.set_aspect("equal")
-        axis.set_xlim(-maze.x_map_center, maze.x_map_center)
-        axis.set_ylim(-maze.y_map_center, maze.y_map_center)
-        axis.set_xticks([])
-        axis.set_yticks([])
-    np.atleast_1d(axes)[0].legend(fontsize=7, loc="lower left")
-    success = bool(info[trainer.info.success_key])
-    figure.suptitle(f"{settings.env}, {settings.hops}-hop planner, epoch {state['training']['epoch']}: "
-                    f"episode {'reached' if success else 'did not reach'} the goal")
+    figure, axes = plt.subplots(episodes, snapshots, figsize=(3.3 * snapshots, 3.5 * episodes), squeeze=False)
+    colours = ["tab:orange", "tab:blue", "tab:purple", "tab:brown"]
+    for row, (episode, episode_axes) in enumerate(zip(runs, axes)):
+        path, waypoints = episode["path"], episode["waypoints"]
+        times = np.linspace(0, len(waypoints) - 1, snapshots + 2).astype(int)[1:-1]
+        for axis, t in zip(episode_axes, times):
+            draw_maze(axis, maze)
+            axis.plot(path[:t + 1, 0], path[:t + 1, 1], color="tab:green", lw=1.5, label="path")
+            axis.scatter(*path[t], s=110, color="tab:green", edgecolor="k", zorder=3, label="agent")
+            axis.scatter(*episode["goal"], s=170, marker="*", color="tab:red", edgecolor="k", zorder=3, label="goal")
+            for n, point in enumerate(waypoints[t]):
+                axis.scatter(*point, s=70, marker="D", zorder=3, color=colours[n % 4], edgecolor="k",
+                             label=f"waypoint {n + 1}" + (" (worker's goal)" if n == len(waypoints[t]) - 1 else ""))
+            axis.set_title(f"episode {row} (seed {row}), t = {t}: "
+                           f"{'reached' if episode['success'] else 'not reached'}", fontsize=8)
+    axes[0, 0].legend(fontsize=6.5, loc="lower left")
+    figure.suptitle(f"{settings.env}, {settings.hops}-hop planner, epoch {state['training']['epoch']}. Over "
+                    f"{measured['episodes']} episodes: success {measured['success']:.2f}; the goal is behind a wall "
+                    f"at {measured['goal_behind_wall']:.0%} of steps, and there\nthe worker's subgoal is reachable in a "
+                    f"straight line at {measured['subgoal_reachable_when_goal_behind_wall']:.0%}; "
+                    f"{measured['waypoints_in_walls']:.0%} of decoded waypoints lie inside walls "
+                    f"({measured['map_in_walls']:.0%} of the map is wall)", fontsize=9)
     figure.tight_layout()
-    figure.savefig(out, dpi=120)
+    figure.savefig(out, dpi=110)
     print(f"wrote {out}")
 
 
 if __name__ == "__main__":
-    if len(sys.argv) >= 3 and sys.argv[1] == "curves":
-        for folder in sys.argv[2:]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    curves = commands.add_parser("curves", help="learning curves of experiment folders")
+    curves.add_argument("folders", nargs="+")
+    subgoals = commands.add_parser("subgoals", help="the decoded waypoints of a hierarchical PointMaze checkpoint")
+    subgoals.add_argument("checkpoint")
+    subgoals.add_argument("out")
+    subgoals.add_argument("--episodes", type=int, default=4, help="episodes drawn, a row each [4]")
+    subgoals.add_argument("--measure", type=int, default=20, help="episodes the wall statistics count [20]")
+    args = parser.parse_args()
+    if args.command == "curves":
+        for folder in args.folders:
             plot_curves(folder)
-    elif len(sys.argv) == 4 and sys.argv[1] == "subgoals":
-        plot_subgoals(sys.argv[2], sys.argv[3])
     else:
-        raise SystemExit(__doc__)
+        plot_subgoals(args.checkpoint, args.out, args.episodes, args.measure)

@@ -33,6 +33,7 @@ def test_a_run_scores_its_last_evaluation_within_30_minutes_and_the_table_judges
     text = "\n".join(laptop_targets.table(str(tmp_path)))
     hier = next(line for line in text.splitlines() if line.startswith(f"| {stats.label('hier_reg1')} |"))
     flat = next(line for line in text.splitlines() if line.startswith(f"| {stats.label('flat')} |"))
-    assert "| 0.800 |" in hier and hier.endswith("| stretch met |") and "0.90 (29.8 min, 2k steps)" in hier
-    assert flat.endswith("| not met |")
+    assert "| 0.800 |" in hier and "| stretch met |" in hier and "0.90 (29.8 min, 2k steps)" in hier
+    assert hier.endswith("| 0.90 / 0.90, 0.70 / 0.70, 0.80 / 0.80 |")  # minutes 20-30 hold one evaluation each
+    assert "| not met |" in flat and flat.endswith("| 0.05 / 0.05, 0.06 / 0.06, 0.07 / 0.07 |")
     assert "'Hierarchy > flat' within 30 minutes (the rule of results/README.md): **holds**" in text

@@ -1,0 +1,50 @@
+"""results/plot.py: the wall geometry behind the subgoal statistics (issue 'results/, second pass', Fig. 9)."""
+from __future__ import annotations
+
+import gymnasium as gym
+import gymnasium_robotics
+import numpy as np
+import pytest
+
+import plot
+
+gym.register_envs(gymnasium_robotics)
+
+
+@pytest.fixture(scope="module")
+def maze():
+    env = gym.make("PointMaze_Medium_Diverse_GR-v3")
+    yield env.unwrapped.maze
+    env.close()
+
+
+def free_cells_across_a_wall(maze):
+    """Two free cells of one row with a wall cell between them, and a free neighbour of the first."""
+    grid = np.array([[1 if c == 1 else 0 for c in row] for row in maze.maze_map])
+    for i, row in enumerate(grid):
+        for j in range(1, len(row) - 1):
+            if row[j] == 1 and row[j - 1] == 0 and row[j + 1] == 0 and (grid[i - 1, j - 1] == 0 or grid[i + 1, j - 1] == 0):
+                neighbour = (i - 1, j - 1) if grid[i - 1, j - 1] == 0 else (i + 1, j - 1)
+                return [maze.cell_rowcol_to_xy(np.array(c)) for c in [(i, j - 1), (i, j + 1), neighbour]]
+    raise AssertionError("no wall between two free cells in this maze")
+
+
+def test_a_segment_through_a_wall_is_blocked_and_one_between_neighbouring_free_cells_is_not(maze):
+    left, right, neighbour = free_cells_across_a_wall(maze)
+    assert not plot.wall_cell(maze, left) and plot.wall_cell(maze, (left + right) / 2)
+    assert plot.blocked(maze, left, right) and plot.blocked(maze, right, left)
+    assert not plot.blocked(maze, left, neighbour)
+    assert plot.wall_cell(maze, np.array([1e3, 0.0]))  # outside the maze counts as wall
+
+
+def test_a_subgoal_at_the_goal_behind_a_wall_is_never_reachable_and_one_beside_the_agent_always(maze):
+    left, right, neighbour = free_cells_across_a_wall(maze)
+    steps = 5
+    path = np.repeat(left[None], steps + 1, axis=0)
+    at_goal = {"path": path, "goal": right, "success": False, "waypoints": np.repeat(right[None, None], steps, 0)}
+    beside = dict(at_goal, waypoints=np.repeat(neighbour[None, None], steps, 0))
+    for episode, reachable in [(at_goal, 0.0), (beside, 1.0)]:
+        measured = plot.wall_statistics(maze, [episode])
+        assert measured["goal_behind_wall"] == 1.0 and measured["steps"] == steps
+        assert measured["subgoal_reachable_when_goal_behind_wall"] == reachable
+        assert measured["waypoints_in_walls"] == 0.0 and 0.0 < measured["map_in_walls"] < 1.0
