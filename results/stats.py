@@ -54,7 +54,9 @@ LABELS = {
 }
 TITLES = {
     "exp1_pointmaze_small": "Exp. 1: PointMaze Medium, small worker (8 units)",
+    "exp1_pointmaze_laptop": "Exp. 1: PointMaze Medium, small worker (8 units), laptop preset, 100 evaluation episodes",
     "exp1_fetchpush_small": "Exp. 1: FetchPush, small worker (8 units)",
+    "exp1_fetchpush_authors": "Exp. 1: FetchPush, small worker (8 units), the authors' schedule",
     "exp2_pointmaze_quadrants": "Exp. 2: PointMaze Medium, quadrant ensemble",
     "exp3_pointmaze_concat": "Exp. 3: PointMaze Medium, capable worker, MRN vs concat critic",
     "exp4_pointmaze_hops": "Exp. 4: PointMaze Medium, small worker, hops N",
@@ -82,6 +84,16 @@ def method_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
     methods.sort(key=lambda m: (list(LABELS).index(m) if m in LABELS else len(LABELS), m))
     logs = {m: [read_log(p) for p in sorted(glob.glob(os.path.join(folder, m, "seed*.csv")))] for m in methods}
     return {m: [log for log in runs if log] for m, runs in logs.items() if any(runs)}
+
+
+def experiment_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
+    """method_logs with every run cut to the epochs that every run of the experiment reached, so that
+    all methods are scored at the same env steps. (Only exp1_pointmaze_laptop has runs of different
+    lengths: its flat and hier lambda=1 runs trained for 30 minutes of wall clock, and flat, with
+    cheaper updates, made about three times the epochs.)"""
+    logs = method_logs(folder)
+    length = min(common_length(runs) for runs in logs.values())
+    return {m: [{k: v[:length] for k, v in run.items()} for run in runs] for m, runs in logs.items()}
 
 
 def label(method: str) -> str:
@@ -190,16 +202,17 @@ class Claim:
     comparisons: list[Comparison]
 
 
+EXP1 = ["exp1_pointmaze_small", "exp1_pointmaze_laptop", "exp1_fetchpush_small"]  # every folder of experiment 1
 CLAIMS = [
     Claim("With a resource-constrained worker, the flat baseline consistently underperforms both "
           "hierarchical variants (Sec. 5.3.1, Fig. 3)",
-          [Comparison(e, h, ">", "flat") for e in ["exp1_pointmaze_small", "exp1_fetchpush_small"]
+          [Comparison(e, h, ">", "flat") for e in EXP1
            for h in ["hier_reg0", "hier_reg1"]]),
     Claim("... and the hierarchical variants learn effectively (Sec. 5.3.1): above chance",
-          [Comparison(e, h, ">", "chance") for e in ["exp1_pointmaze_small", "exp1_fetchpush_small"]
+          [Comparison(e, h, ">", "chance") for e in EXP1
            for h in ["hier_reg0", "hier_reg1"]]),
     Claim("Trajectory regularisation tends to help the hierarchy, most noticeably on PointMaze (Sec. 5.3.1)",
-          [Comparison(e, "hier_reg1", ">", "hier_reg0") for e in ["exp1_pointmaze_small", "exp1_fetchpush_small"]]),
+          [Comparison(e, "hier_reg1", ">", "hier_reg0") for e in EXP1]),
     Claim("Four small quadrant workers without regularisation reach a final success comparable to one "
           "capable flat worker (Sec. 5.4, Fig. 5)",
           [Comparison("exp2_pointmaze_quadrants", "hier_quadrants_reg0", "=", "flat_capable")]),
@@ -232,8 +245,16 @@ def side(experiment: str, method: str, score: str) -> tuple[str, np.ndarray | No
     if method == "chance":
         level = CHANCE[env_of(folder)]
         return f"chance ({level:g})", None, (level, level, level)
-    scores = SCORES[score](method_logs(folder)[method])
+    scores = SCORES[score](experiment_logs(folder)[method])
     return label(method), scores, iqm_interval(scores)
+
+
+def budget(experiment: str) -> str:
+    """'PointMaze, 600k steps': the env and the env steps at which an experiment's runs are scored."""
+    folder = os.path.join(RESULTS, experiment)
+    runs = next(iter(experiment_logs(folder).values()))
+    env = "FetchPush" if "FetchPush" in env_of(folder) else "PointMaze"
+    return f"{env}, {int(runs[0]['env_steps'][-1]) // 1000}k steps"
 
 
 def fmt(point: float, low: float, high: float) -> str:
@@ -248,7 +269,7 @@ def claims_table() -> list[str]:
             x_name, x_scores, x = side(c.experiment, c.x, c.score)
             y_name, y_scores, y = side(c.experiment, c.y, c.score)
             p = fmt(*improvement_probability(x_scores, y_scores)) if y_scores is not None else "—"
-            env = "FetchPush" if "fetchpush" in c.experiment else "PointMaze"
+            env = budget(c.experiment)
             lines.append(f"| {claim.text if i == 0 else '〃'} | {env}: {x_name} {c.relation} {y_name} ({c.score}) | "
                          f"{fmt(*x)} | {fmt(*y)} | {p} | **{verdict(c.relation, x[1:], y[1:])}** |")
     return lines
@@ -258,7 +279,7 @@ def claims_table() -> list[str]:
 def experiment_table(folder: str) -> list[str]:
     lines = [f"| method | seeds | env steps | updates | wall minutes per run | final success per seed "
              f"(last {LAST_EPOCHS} epochs) | IQM [95% CI] |", "|---|---|---|---|---|---|---|"]
-    for method, runs in method_logs(folder).items():
+    for method, runs in experiment_logs(folder).items():
         length = common_length(runs)
         scores = final_scores(runs)
         minutes = np.mean([run["wall_seconds"][length - 1] for run in runs]) / 60
@@ -271,7 +292,7 @@ def experiment_table(folder: str) -> list[str]:
 def experiment_details(folder: str) -> list[str]:
     """Per seed: first epoch with any success, evaluations with any success, and the planner's excess."""
     lines = []
-    for method, runs in method_logs(folder).items():
+    for method, runs in experiment_logs(folder).items():
         first = [str(int(np.argmax(run["success_rate"] > 0)) + 1) if (run["success_rate"] > 0).any() else "none"
                  for run in runs]
         any_success = [str(int((run["success_rate"] > 0).sum())) for run in runs]
@@ -283,6 +304,35 @@ def experiment_details(folder: str) -> list[str]:
             text += f"; worker_loss − planner_loss over the last {LAST_EPOCHS} epochs {excess} (planner_loss {planner})"
         lines.append(text)
     return lines
+
+
+PLANNER_COLUMNS = ["success_rate_flat_acting", "bound_gap", "subgoal_to_goal", "subgoal_to_achieved"]
+
+
+def planner_table(folder: str) -> list[str]:
+    """What the planner does, for hierarchical runs that log its diagnostics (runs from 2026-12-14 on):
+    success with the planner against the same agent acting flat on the same evaluation episodes, the
+    gap of Eq. (9), the action penalty (the part of worker_loss that is not -Q), and where the decoded
+    subgoal lies; each over the scoring epochs, per seed."""
+    lines = []
+    for method, runs in experiment_logs(folder).items():
+        # Flat runs leave these columns empty, which read_log keeps as text.
+        if not all(c in runs[0] and runs[0][c].dtype.kind == "f" and np.isfinite(runs[0][c]).all()
+                   for c in PLANNER_COLUMNS):
+            continue
+        planned, flat_acting = final_scores(runs), final_scores(runs, "success_rate_flat_acting")
+        per_seed = {c: ", ".join(f"{v:.3f}" for v in final_scores(runs, c)) for c in PLANNER_COLUMNS + ["action_penalty"]}
+        rule = verdict(">", iqm_interval(planned)[1:], iqm_interval(flat_acting)[1:])
+        lowest_gap = ", ".join(f"{run['bound_gap'].min():.4f}" for run in runs)  # Eq. (9): never below 0
+        lines.append(f"| {label(method)} | {fmt(*iqm_interval(planned))} | {fmt(*iqm_interval(flat_acting))} | "
+                     f"{rule} | {per_seed['bound_gap']} | {lowest_gap} | {per_seed['action_penalty']} | {per_seed['subgoal_to_goal']} | "
+                     f"{per_seed['subgoal_to_achieved']} |")
+    if not lines:
+        return []
+    return ["| method | success, acting with the planner: IQM [95% CI] | success, the same agent acting flat "
+            "(a = π_ll(s, g)): IQM [95% CI] | planner > acting flat | bound_gap per seed | lowest bound_gap at any epoch | "
+            "action_penalty per seed | subgoal to goal per seed | subgoal to achieved per seed |",
+            "|---|---|---|---|---|---|---|---|---|"] + lines
 
 
 def main() -> None:
@@ -298,6 +348,9 @@ def main() -> None:
         print(f"## {TITLES.get(name, name)} ({name}, {env_of(folder)}, chance {CHANCE[env_of(folder)]:g})\n")
         print("\n".join(experiment_table(folder)) + "\n")
         print("\n".join(experiment_details(folder)) + "\n")
+        if planner_table(folder):
+            print(f"What the planner does (last {LAST_EPOCHS} scored epochs):\n")
+            print("\n".join(planner_table(folder)) + "\n")
     print(f"## The claims (bootstrap: {REPS} resamples, seed {SEED})\n")
     print("\n".join(claims_table()))
 
