@@ -122,7 +122,7 @@ def wall_statistics(maze, episodes: list[dict]) -> dict:
             if blocked(maze, agent_xy, episode["goal"]):
                 behind_wall += 1
                 reachable += not blocked(maze, agent_xy, waypoints[-1])
-    cells = [cell == 1 for row in maze.maze_map for cell in row]  # a point drawn uniformly over the map: this share in walls
+    cells = [cell == 1 for row in maze.maze_map for cell in row]  # a uniform point of the map: in a wall this often
     return {"episodes": len(episodes), "success": np.mean([e["success"] for e in episodes]), "steps": steps,
             "map_in_walls": float(np.mean(cells)),
             "goal_behind_wall": behind_wall / steps, "subgoal_reachable_when_goal_behind_wall":

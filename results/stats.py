@@ -89,7 +89,7 @@ def method_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
 def experiment_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
     """method_logs with every run cut to the epochs that every run of the experiment reached, so that
     all methods are scored at the same env steps. (Only exp1_pointmaze_laptop has runs of different
-    lengths: its flat and hier lambda=1 runs trained for 30 minutes of wall clock, and flat, with
+    lengths so far: its flat and hier lambda=1 runs trained for 30 minutes of wall clock, and flat, with
     cheaper updates, made about three times the epochs.)"""
     logs = method_logs(folder)
     length = min(common_length(runs) for runs in logs.values())
@@ -321,17 +321,19 @@ def planner_table(folder: str) -> list[str]:
                    for c in PLANNER_COLUMNS):
             continue
         planned, flat_acting = final_scores(runs), final_scores(runs, "success_rate_flat_acting")
-        per_seed = {c: ", ".join(f"{v:.3f}" for v in final_scores(runs, c)) for c in PLANNER_COLUMNS + ["action_penalty"]}
+        per_seed = {c: ", ".join(f"{v:.3f}" for v in final_scores(runs, c))
+                    for c in PLANNER_COLUMNS + ["action_penalty"]}
         rule = verdict(">", iqm_interval(planned)[1:], iqm_interval(flat_acting)[1:])
         lowest_gap = ", ".join(f"{run['bound_gap'].min():.4f}" for run in runs)  # Eq. (9): never below 0
         lines.append(f"| {label(method)} | {fmt(*iqm_interval(planned))} | {fmt(*iqm_interval(flat_acting))} | "
-                     f"{rule} | {per_seed['bound_gap']} | {lowest_gap} | {per_seed['action_penalty']} | {per_seed['subgoal_to_goal']} | "
-                     f"{per_seed['subgoal_to_achieved']} |")
+                     f"{rule} | {per_seed['bound_gap']} | {lowest_gap} | {per_seed['action_penalty']} | "
+                     f"{per_seed['subgoal_to_goal']} | {per_seed['subgoal_to_achieved']} |")
     if not lines:
         return []
     return ["| method | success, acting with the planner: IQM [95% CI] | success, the same agent acting flat "
-            "(a = π_ll(s, g)): IQM [95% CI] | planner > acting flat | bound_gap per seed | lowest bound_gap at any epoch | "
-            "action_penalty per seed | subgoal to goal per seed | subgoal to achieved per seed |",
+            "(a = π_ll(s, g)): IQM [95% CI] | planner > acting flat | bound_gap per seed | "
+            "lowest bound_gap at any epoch | action_penalty per seed | subgoal to goal per seed | "
+            "subgoal to achieved per seed |",
             "|---|---|---|---|---|---|---|---|---|"] + lines
 
 
@@ -348,9 +350,10 @@ def main() -> None:
         print(f"## {TITLES.get(name, name)} ({name}, {env_of(folder)}, chance {CHANCE[env_of(folder)]:g})\n")
         print("\n".join(experiment_table(folder)) + "\n")
         print("\n".join(experiment_details(folder)) + "\n")
-        if planner_table(folder):
+        planner = planner_table(folder)
+        if planner:
             print(f"What the planner does (last {LAST_EPOCHS} scored epochs):\n")
-            print("\n".join(planner_table(folder)) + "\n")
+            print("\n".join(planner) + "\n")
     print(f"## The claims (bootstrap: {REPS} resamples, seed {SEED})\n")
     print("\n".join(claims_table()))
 

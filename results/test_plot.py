@@ -23,9 +23,10 @@ def free_cells_across_a_wall(maze):
     grid = np.array([[1 if c == 1 else 0 for c in row] for row in maze.maze_map])
     for i, row in enumerate(grid):
         for j in range(1, len(row) - 1):
-            if row[j] == 1 and row[j - 1] == 0 and row[j + 1] == 0 and (grid[i - 1, j - 1] == 0 or grid[i + 1, j - 1] == 0):
-                neighbour = (i - 1, j - 1) if grid[i - 1, j - 1] == 0 else (i + 1, j - 1)
-                return [maze.cell_rowcol_to_xy(np.array(c)) for c in [(i, j - 1), (i, j + 1), neighbour]]
+            wall_between_free_cells = row[j] == 1 and row[j - 1] == 0 and row[j + 1] == 0
+            free_neighbours = [(k, j - 1) for k in (i - 1, i + 1) if grid[k, j - 1] == 0]  # above or below the left one
+            if wall_between_free_cells and free_neighbours:
+                return [maze.cell_rowcol_to_xy(np.array(c)) for c in [(i, j - 1), (i, j + 1), free_neighbours[0]]]
     raise AssertionError("no wall between two free cells in this maze")
 
 
