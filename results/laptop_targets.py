@@ -21,9 +21,10 @@ import os
 import numpy as np
 
 import stats
+from tune_laptop import TARGET  # the target the study aimed at
 
 BUDGET_MINUTES = 30.0
-TARGET, STRETCH = 0.5, 0.8
+STRETCH = 0.8
 
 
 def score(run: dict[str, np.ndarray], minutes: float = BUDGET_MINUTES) -> tuple[float, float, int] | None:

@@ -22,31 +22,17 @@ import os
 import numpy as np
 
 import stats
+from jobs import finished_log  # results/jobs.py
 
 HERE = os.path.join(stats.RESULTS, "precision_ab")
 TASKS = {"fetchpush_flat_capable": "FetchPush-v4, flat agent, capable worker (authors' schedule)",
          "pointmaze_hier_small": "PointMaze Medium, hierarchy + reg. (λ=1), small worker"}
 
 
-def planned_epochs() -> dict[str, int]:
-    """--epochs of every job of results/jobs_precision_ab.txt, by its log path under results/."""
-    planned = {}
-    with open(os.path.join(stats.RESULTS, "jobs_precision_ab.txt")) as file:
-        for line in file:
-            if line.strip() and not line.startswith("#"):
-                words = line.split()
-                planned[words[0]] = int(words[words.index("--epochs") + 1])
-    return planned
-
-
 def runs_of(task: str, precision: str) -> dict[int, dict[str, np.ndarray]]:
     """The finished runs (all their --epochs logged) of one task and precision, by seed."""
-    planned, runs = planned_epochs(), {}
-    for path in sorted(glob.glob(os.path.join(HERE, task, precision, "seed*.csv"))):
-        run = stats.read_log(path)
-        if len(run.get("epoch", [])) == planned.get(os.path.relpath(path, stats.RESULTS)):
-            runs[int(os.path.basename(path)[4:-4])] = run
-    return runs
+    return {int(os.path.basename(path)[4:-4]): stats.read_log(path)
+            for path in sorted(glob.glob(os.path.join(HERE, task, precision, "seed*.csv"))) if finished_log(path)}
 
 
 def per_update_ms(run: dict[str, np.ndarray]) -> float:

@@ -42,42 +42,13 @@ import time
 
 import ray
 
+from jobs import Job, finished, log_rows, read_jobs, read_text, trained_minutes  # results/jobs.py
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TAIL_LINES = 10         # of a failed job's output, in the report
 POLL_SECONDS = 1.0      # how often a task looks at its run's log
 TTY_STATUS_SECONDS = 2  # status line refresh on a terminal; in a file or a pipe, once a minute
 FILE_STATUS_SECONDS = 60
-
-
-@dataclasses.dataclass
-class Job:
-    log: str           # as written in the jobs file, relative to its folder
-    flags: list[str]   # mhrl.py flags, without --log/--save/--threads (the runner adds them)
-
-    @property
-    def name(self) -> str:  # file name stem of its checkpoint and output in the runs folder
-        return os.path.splitext(self.log)[0].replace("/", "-")
-
-    @property
-    def epochs(self) -> int | None:
-        return int(self.flags[self.flags.index("--epochs") + 1]) if "--epochs" in self.flags else None
-
-    @property
-    def minutes(self) -> float | None:  # a wall-clock budget (mhrl.py --minutes), over all its resumes
-        return float(self.flags[self.flags.index("--minutes") + 1]) if "--minutes" in self.flags else None
-
-
-def read_jobs(path: str) -> list[Job]:
-    jobs = []
-    for line in open(path):
-        words = shlex.split(line, comments=True)
-        if words:
-            jobs.append(Job(words[0], words[1:]))
-    names = [job.name for job in jobs]
-    duplicate = next((n for n in names if names.count(n) > 1), None)
-    if duplicate:
-        raise SystemExit(f"run.py: {path} names the log of {duplicate} twice")
-    return jobs
 
 
 def mhrl_command(python: str, snapshot: str, job: Job, log: str, checkpoint: str) -> list[str]:
@@ -93,33 +64,6 @@ def mhrl_command(python: str, snapshot: str, job: Job, log: str, checkpoint: str
     return [python, snapshot, *job.flags, "--log", log, "--save", checkpoint, "--threads", "1"]
 
 
-def log_rows(text: str | None) -> int:
-    return max(0, len(text.strip().splitlines()) - 1) if text else 0  # less the header
-
-
-def read_text(path: str) -> str | None:
-    try:
-        with open(path) as file:
-            return file.read()
-    except FileNotFoundError:
-        return None
-
-
-def trained_minutes(text: str | None) -> float:
-    """The run's training wall clock so far: its log's last wall_seconds, in minutes."""
-    rows = list(csv.DictReader(io.StringIO(text))) if text else []
-    return float(rows[-1]["wall_seconds"]) / 60 if rows else 0.0
-
-
-def finished(job: Job, log_text: str | None) -> bool:
-    """The log has every epoch the job asks for, or, with --minutes, that many minutes of training.
-    (A job without either is always resumed, which for a finished checkpoint takes a few seconds.)"""
-    if job.minutes is not None and log_text and trained_minutes(log_text) >= job.minutes:
-        return True
-    return job.epochs is not None and log_rows(log_text) >= job.epochs
-
-
-# --- The task: one run of mhrl.py on one CPU of the cluster ------------------------------------------
 def die_with_parent():
     """A preexec_fn: the child gets SIGTERM when the Ray worker that started it dies, so that stopping
     the runner (or losing a node) leaves no orphaned training run. (mhrl's checkpoints are written

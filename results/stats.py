@@ -18,7 +18,6 @@ import csv
 import dataclasses
 import glob
 import os
-import shlex
 import warnings
 
 import numpy as np
@@ -27,11 +26,14 @@ import scipy.stats
 from rliable import library as rly
 from rliable import metrics
 
+from jobs import finished_log, job_of, results_jobs  # results/jobs.py
+
 RESULTS = os.path.dirname(os.path.abspath(__file__))
 LAST_EPOCHS = 3     # 3 evaluations of 20 episodes each: 60 episodes per run instead of 20
 REPS = 2000         # bootstrap resamples; with 3 seeds the 95% interval of the IQM is [worst, best] seed anyway
 SEED = 0            # of the bootstrap resampling, so that every number here is reproducible
 TOLERANCE = 1e-9    # equal scores (means of multiples of 1/20) may differ in the last float bit
+SEEDS_FOR_A_VERDICT = 3  # finished seeds each side of a comparison needs; until then it is "pending"
 
 # Zero-action success rates (shared/reference-implementation.md: FetchPush over 200 episodes).
 CHANCE = {"FetchPush-v4": 0.055, "PointMaze_Medium_Diverse_GR-v3": 0.0}
@@ -56,7 +58,7 @@ TITLES = {
     "exp1_pointmaze_small": "Exp. 1: PointMaze Medium, small worker (8 units)",
     "exp1_pointmaze_laptop": "Exp. 1: PointMaze Medium, small worker (8 units), laptop preset, 100 evaluation episodes",
     "exp1_fetchpush_small": "Exp. 1: FetchPush, small worker (8 units)",
-    "exp1_fetchpush_authors": "Exp. 1: FetchPush, small worker (8 units), the authors' schedule",
+    "exp1_fetchpush_authors": "Exp. 1: FetchPush, small worker (8 units), the authors' schedule, 100 evaluation episodes",
     "exp2_pointmaze_quadrants": "Exp. 2: PointMaze Medium, quadrant ensemble",
     "exp3_pointmaze_concat": "Exp. 3: PointMaze Medium, capable worker, MRN vs concat critic",
     "exp4_pointmaze_hops": "Exp. 4: PointMaze Medium, small worker, hops N",
@@ -79,11 +81,15 @@ def read_log(path: str) -> dict[str, np.ndarray]:
 
 
 def method_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
-    """Experiment folder -> {method: [log of each seed]}, methods in LABELS order."""
-    methods = [d for d in os.listdir(folder) if glob.glob(os.path.join(folder, d, "seed*.csv"))]
-    methods.sort(key=lambda m: (list(LABELS).index(m) if m in LABELS else len(LABELS), m))
-    logs = {m: [read_log(p) for p in sorted(glob.glob(os.path.join(folder, m, "seed*.csv")))] for m in methods}
-    return {m: [log for log in runs if log] for m, runs in logs.items() if any(runs)}
+    """Experiment folder -> {method: [log of each finished seed]}, methods in LABELS order. A log
+    its job has not finished (a study still running, or stopped to be resumed) is left out."""
+    logs = {}
+    for method in os.listdir(folder):
+        paths = [p for p in sorted(glob.glob(os.path.join(folder, method, "seed*.csv"))) if finished_log(p)]
+        if paths:
+            logs[method] = [read_log(p) for p in paths]
+    return dict(sorted(logs.items(), key=lambda item: (list(LABELS).index(item[0]) if item[0] in LABELS
+                                                        else len(LABELS), item[0])))
 
 
 def experiment_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
@@ -92,8 +98,20 @@ def experiment_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
     lengths so far: its flat and hier lambda=1 runs trained for 30 minutes of wall clock, and flat, with
     cheaper updates, made about three times the epochs.)"""
     logs = method_logs(folder)
+    if not logs:
+        return {}
     length = min(common_length(runs) for runs in logs.values())
     return {m: [{k: v[:length] for k, v in run.items()} for run in runs] for m, runs in logs.items()}
+
+
+def progress(folder: str) -> tuple[int, int]:
+    """(finished, planned) runs of an experiment: of the jobs whose log lies in one of its method
+    folders (some are links to another experiment's), how many have finished."""
+    folder = os.path.realpath(folder)
+    linked = {os.path.realpath(d) for d in glob.glob(os.path.join(folder, "*")) if os.path.islink(d)}
+    logs = [log for log in results_jobs()
+            if os.path.dirname(os.path.dirname(log)) == folder or os.path.dirname(log) in linked]
+    return sum(finished_log(log) for log in logs), len(logs)
 
 
 def label(method: str) -> str:
@@ -101,15 +119,8 @@ def label(method: str) -> str:
 
 
 def job_flags(folder: str) -> list[str]:
-    """The mhrl.py flags of an experiment's first run, read from the jobs files (which name every
-    committed log; real paths, because exp 3-5 link some method folders to the runs of exp 1-2)."""
-    methods = {os.path.realpath(os.path.join(folder, m)) for m in os.listdir(folder)}
-    for jobs in sorted(glob.glob(os.path.join(RESULTS, "jobs*.txt"))):
-        for line in open(jobs):
-            words = shlex.split(line, comments=True)
-            if words and os.path.realpath(os.path.join(RESULTS, os.path.dirname(words[0]))) in methods:
-                return words[1:]
-    raise ValueError(f"no jobs file names a log under {folder}")
+    """The mhrl.py flags of an experiment's first run, from the jobs file that names its log."""
+    return job_of(sorted(glob.glob(os.path.join(folder, "*", "seed*.csv")))[0]).flags
 
 
 def flag(folder: str, name: str) -> str:
@@ -202,7 +213,8 @@ class Claim:
     comparisons: list[Comparison]
 
 
-EXP1 = ["exp1_pointmaze_small", "exp1_pointmaze_laptop", "exp1_fetchpush_small"]  # every folder of experiment 1
+EXP1 = ["exp1_pointmaze_small", "exp1_pointmaze_laptop", "exp1_fetchpush_small",  # every folder of experiment 1
+        "exp1_fetchpush_authors"]
 CLAIMS = [
     Claim("With a resource-constrained worker, the flat baseline consistently underperforms both "
           "hierarchical variants (Sec. 5.3.1, Fig. 3)",
@@ -252,8 +264,11 @@ def side(experiment: str, method: str, score: str) -> tuple[str, np.ndarray | No
 def budget(experiment: str) -> str:
     """'PointMaze, 600k steps': the env and the env steps at which an experiment's runs are scored."""
     folder = os.path.join(RESULTS, experiment)
-    runs = next(iter(experiment_logs(folder).values()))
     env = "FetchPush" if "FetchPush" in env_of(folder) else "PointMaze"
+    logs = experiment_logs(folder)
+    if not logs:
+        return f"{env}, {experiment}"
+    runs = next(iter(logs.values()))
     return f"{env}, {int(runs[0]['env_steps'][-1]) // 1000}k steps"
 
 
@@ -266,10 +281,18 @@ def claims_table() -> list[str]:
              "|---|---|---|---|---|---|"]
     for claim in CLAIMS:
         for i, c in enumerate(claim.comparisons):
+            env = budget(c.experiment)
+            seeds = {m: len(method_logs(os.path.join(RESULTS, c.experiment)).get(m, []))
+                     for m in {c.x, c.y} - {"chance"}}
+            if min(seeds.values()) < SEEDS_FOR_A_VERDICT:  # a study still running: no interval yet
+                have = [side(c.experiment, m, c.score)[0] if m == "chance" else
+                        f"{label(m)}: {seeds[m]} of {SEEDS_FOR_A_VERDICT} seeds finished" for m in (c.x, c.y)]
+                lines.append(f"| {claim.text if i == 0 else '〃'} | {env}: {label(c.x)} {c.relation} {label(c.y)} "
+                             f"({c.score}) | {have[0]} | {have[1]} | — | **pending** |")
+                continue
             x_name, x_scores, x = side(c.experiment, c.x, c.score)
             y_name, y_scores, y = side(c.experiment, c.y, c.score)
             p = fmt(*improvement_probability(x_scores, y_scores)) if y_scores is not None else "—"
-            env = budget(c.experiment)
             lines.append(f"| {claim.text if i == 0 else '〃'} | {env}: {x_name} {c.relation} {y_name} ({c.score}) | "
                          f"{fmt(*x)} | {fmt(*y)} | {p} | **{verdict(c.relation, x[1:], y[1:])}** |")
     return lines
@@ -285,8 +308,14 @@ def experiment_table(folder: str) -> list[str]:
         minutes = np.mean([run["wall_seconds"][length - 1] for run in runs]) / 60
         lines.append(f"| {label(method)} (`{method}`) | {len(runs)} | {int(runs[0]['env_steps'][length - 1]):,} | "
                      f"{int(runs[0]['updates'][length - 1]):,} | {minutes:.1f} | "
-                     f"{', '.join(f'{s:.3f}' for s in scores)} | {fmt(*iqm_interval(scores))} |")
+                     f"{', '.join(f'{s:.3f}' for s in scores)} | {interval_or_pending(scores)} |")
     return lines
+
+
+def interval_or_pending(scores: np.ndarray) -> str:
+    if len(scores) < SEEDS_FOR_A_VERDICT:
+        return f"pending ({len(scores)} of {SEEDS_FOR_A_VERDICT} seeds)"
+    return fmt(*iqm_interval(scores))
 
 
 def experiment_details(folder: str) -> list[str]:
@@ -323,9 +352,10 @@ def planner_table(folder: str) -> list[str]:
         planned, flat_acting = final_scores(runs), final_scores(runs, "success_rate_flat_acting")
         per_seed = {c: ", ".join(f"{v:.3f}" for v in final_scores(runs, c))
                     for c in PLANNER_COLUMNS + ["action_penalty"]}
-        rule = verdict(">", iqm_interval(planned)[1:], iqm_interval(flat_acting)[1:])
+        rule = (verdict(">", iqm_interval(planned)[1:], iqm_interval(flat_acting)[1:])
+                if len(runs) >= SEEDS_FOR_A_VERDICT else "pending")
         lowest_gap = ", ".join(f"{run['bound_gap'].min():.4f}" for run in runs)  # Eq. (9): never below 0
-        lines.append(f"| {label(method)} | {fmt(*iqm_interval(planned))} | {fmt(*iqm_interval(flat_acting))} | "
+        lines.append(f"| {label(method)} | {interval_or_pending(planned)} | {interval_or_pending(flat_acting)} | "
                      f"{rule} | {per_seed['bound_gap']} | {lowest_gap} | {per_seed['action_penalty']} | "
                      f"{per_seed['subgoal_to_goal']} | {per_seed['subgoal_to_achieved']} |")
     if not lines:
@@ -348,6 +378,11 @@ def main() -> None:
             continue
         name = os.path.basename(folder)
         print(f"## {TITLES.get(name, name)} ({name}, {env_of(folder)}, chance {CHANCE[env_of(folder)]:g})\n")
+        done, planned = progress(folder)
+        if done < planned:
+            print(f"Still running: {done} of its {planned} runs have finished; only those are scored.\n")
+        if not done:
+            continue
         print("\n".join(experiment_table(folder)) + "\n")
         print("\n".join(experiment_details(folder)) + "\n")
         planner = planner_table(folder)

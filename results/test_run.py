@@ -16,7 +16,8 @@ import pytest
 RUNNER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "run.py")
 sys.path.insert(0, os.path.dirname(RUNNER))
 pytest.importorskip("ray")  # results/requirements.txt
-import run  # noqa: E402  (results/ is not a package)
+import jobs  # noqa: E402  (results/ is not a package)
+import run  # noqa: E402
 TINY = ("--env PointMaze_Medium_Diverse_GR-v3 --cycles 1 --episodes 2 --updates 1 --batch-size 8 "
         "--eval-episodes 2 --hidden 16 --vector sync --seed 0")
 
@@ -82,9 +83,9 @@ def test_runner_runs_resumes_skips_finished_jobs_and_retries_a_failed_one_once(t
 
 
 def test_a_job_with_minutes_is_finished_by_its_clock_and_a_resume_gets_what_the_budget_has_left(tmp_path):
-    job = run.Job("x/seed0.csv", ["--env", "FetchPush-v4", "--minutes", "30", "--epochs", "1000"])
+    job = jobs.Job("x/seed0.csv", ["--env", "FetchPush-v4", "--minutes", "30", "--epochs", "1000"])
     log = "epoch,wall_seconds\n1,600\n2,1200\n"  # 20 minutes trained
-    assert not run.finished(job, log) and run.finished(job, log + "3,1805\n")
+    assert not jobs.finished(job, log) and jobs.finished(job, log + "3,1805\n")
     (tmp_path / "run.csv").write_text(log)
     (tmp_path / "run.pt").write_bytes(b"")
     command = run.mhrl_command("python", "mhrl.py", job, str(tmp_path / "run.csv"), str(tmp_path / "run.pt"))

@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 
+import jobs
 import stats
 
 
@@ -33,10 +34,51 @@ def test_probability_of_improvement_is_one_when_every_run_is_better_and_counts_t
 
 
 def test_every_method_a_claim_compares_has_committed_logs_and_every_experiment_a_chance_level():
+    """Three finished seeds each side, or, for a study still running, three seeds in a jobs file."""
     for claim in stats.CLAIMS:
         for c in claim.comparisons:
             folder = os.path.join(stats.RESULTS, c.experiment)
             assert stats.env_of(folder) in stats.CHANCE
             for method in {c.x, c.y} - {"chance"}:
-                runs = stats.method_logs(folder)[method]
-                assert len(runs) == 3 and stats.common_length(runs) >= stats.LAST_EPOCHS
+                runs = stats.method_logs(folder).get(method, [])
+                if len(runs) < stats.SEEDS_FOR_A_VERDICT:
+                    planned = [log for log in jobs.results_jobs()
+                               if os.path.dirname(log) == os.path.realpath(os.path.join(folder, method))]
+                    assert len(planned) >= stats.SEEDS_FOR_A_VERDICT, (c.experiment, method)
+                else:
+                    assert len(runs) == 3 and stats.common_length(runs) >= stats.LAST_EPOCHS
+
+
+def test_a_log_whose_job_has_not_finished_is_not_scored_and_its_comparisons_are_pending(tmp_path, monkeypatch):
+    monkeypatch.setattr(jobs, "RESULTS", str(tmp_path))
+    monkeypatch.setattr(stats, "RESULTS", str(tmp_path))
+    jobs.results_jobs.cache_clear()
+    lines = [f"exp/{m}/seed{k}.csv --env FetchPush-v4 --epochs 3 --seed {k}" for m in ("flat", "hier") for k in range(3)]
+    (tmp_path / "jobs_exp.txt").write_text("# a study\n" + "\n".join(lines) + "\n")
+
+    def write_log(method: str, seed: int, epochs: int, success: float) -> None:
+        (tmp_path / "exp" / method).mkdir(parents=True, exist_ok=True)
+        rows = [f"{e},{e * 50000},{success},{e * 60.0}" for e in range(1, epochs + 1)]
+        (tmp_path / "exp" / method / f"seed{seed}.csv").write_text(
+            "epoch,env_steps,success_rate,wall_seconds\n" + "\n".join(rows) + "\n")
+    for seed in range(3):
+        write_log("flat", seed, 3, 0.1)
+    write_log("hier", 0, 3, 0.5)
+    write_log("hier", 1, 2, 0.9)  # still running: 2 of its 3 epochs
+    try:
+        folder = str(tmp_path / "exp")
+        logs = stats.method_logs(folder)
+        assert [len(logs[m]) for m in ("flat", "hier")] == [3, 1]
+        assert stats.progress(folder) == (4, 6)
+        # The finished flat runs are not cut to the unfinished run's 2 epochs.
+        assert stats.common_length(stats.experiment_logs(folder)["flat"]) == 3
+        monkeypatch.setattr(stats, "CLAIMS", [stats.Claim("hier beats flat", [
+            stats.Comparison("exp", "hier", ">", "flat"), stats.Comparison("exp", "flat", ">", "chance")])])
+        table = stats.claims_table()
+        assert table[2].endswith("| — | **pending** |") and "1 of 3 seeds finished" in table[2]
+        assert table[3].endswith("| **holds** |")  # 0.1 against chance 0.055, three seeds
+        write_log("hier", 1, 3, 0.9)
+        write_log("hier", 2, 3, 0.7)
+        assert stats.claims_table()[2].endswith("| **holds** |")
+    finally:
+        jobs.results_jobs.cache_clear()

@@ -1,0 +1,99 @@
+"""Jobs files: the one reader of results/jobs*.txt, for the runner (run.py) and the tables (stats.py).
+
+Each line of a jobs file is "<log> <mhrl.py flags>", the log's path relative to the jobs file's
+folder; `#` starts a comment. A job is finished when its log has every epoch it asks for (--epochs),
+or, for a job with --minutes M, M minutes of training in its wall_seconds column. The tables score
+finished logs only: while a study runs, the runner keeps each unfinished log up to date beside the
+finished ones. A log that no jobs file names is taken as it is.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import glob
+import io
+import os
+import shlex
+
+RESULTS = os.path.dirname(os.path.abspath(__file__))
+
+
+@dataclasses.dataclass
+class Job:
+    log: str           # as written in the jobs file, relative to its folder
+    flags: list[str]   # mhrl.py flags, without --log/--save/--threads (the runner adds them)
+
+    @property
+    def name(self) -> str:  # file name stem of its checkpoint and output in the runs folder
+        return os.path.splitext(self.log)[0].replace("/", "-")
+
+    @property
+    def epochs(self) -> int | None:
+        return int(self.flags[self.flags.index("--epochs") + 1]) if "--epochs" in self.flags else None
+
+    @property
+    def minutes(self) -> float | None:  # a wall-clock budget (mhrl.py --minutes), over all its resumes
+        return float(self.flags[self.flags.index("--minutes") + 1]) if "--minutes" in self.flags else None
+
+
+def read_jobs(path: str) -> list[Job]:
+    jobs = []
+    for line in open(path):
+        words = shlex.split(line, comments=True)
+        if words:
+            jobs.append(Job(words[0], words[1:]))
+    names = [job.name for job in jobs]
+    duplicate = next((n for n in names if names.count(n) > 1), None)
+    if duplicate:
+        raise SystemExit(f"{path} names the log of {duplicate} twice")
+    return jobs
+
+
+def read_text(path: str) -> str | None:
+    try:
+        with open(path) as file:
+            return file.read()
+    except FileNotFoundError:
+        return None
+
+
+def log_rows(text: str | None) -> int:
+    return max(0, len(text.strip().splitlines()) - 1) if text else 0  # less the header
+
+
+def trained_minutes(text: str | None) -> float:
+    """The run's training wall clock so far: its log's last wall_seconds, in minutes."""
+    rows = list(csv.DictReader(io.StringIO(text))) if text else []
+    return float(rows[-1]["wall_seconds"]) / 60 if rows else 0.0
+
+
+def finished(job: Job, log_text: str | None) -> bool:
+    """The log has every epoch the job asks for, or, with --minutes, that many minutes of training.
+    (A job without either is always resumed, which for a finished checkpoint takes a few seconds.)"""
+    if job.minutes is not None and log_text and trained_minutes(log_text) >= job.minutes:
+        return True
+    return job.epochs is not None and log_rows(log_text) >= job.epochs
+
+
+@functools.cache
+def results_jobs() -> dict[str, Job]:
+    """Every job of results/jobs*.txt, by the real path of its log (experiments 3-5 link some method
+    folders to the runs of experiments 1-2, so a log may be reached by more than one path)."""
+    return {os.path.realpath(os.path.join(RESULTS, job.log)): job
+            for path in sorted(glob.glob(os.path.join(RESULTS, "jobs*.txt"))) for job in read_jobs(path)}
+
+
+def job_of(log: str) -> Job:
+    """The job of results/jobs*.txt that writes this log."""
+    try:
+        return results_jobs()[os.path.realpath(log)]
+    except KeyError:
+        raise ValueError(f"no jobs file in results/ names the log {log}") from None
+
+
+def finished_log(log: str) -> bool:
+    """Whether the job that writes this log has finished; a log that no jobs file names (a run made
+    by hand) counts as finished."""
+    job = results_jobs().get(os.path.realpath(log))
+    return job is None or finished(job, read_text(log))
