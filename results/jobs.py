@@ -84,14 +84,6 @@ def results_jobs() -> dict[str, Job]:
             for path in sorted(glob.glob(os.path.join(RESULTS, "jobs*.txt"))) for job in read_jobs(path)}
 
 
-def job_of(log: str) -> Job:
-    """The job of results/jobs*.txt that writes this log."""
-    try:
-        return results_jobs()[os.path.realpath(log)]
-    except KeyError:
-        raise ValueError(f"no jobs file in results/ names the log {log}") from None
-
-
 def finished_log(log: str) -> bool:
     """Whether the job that writes this log has finished; a log that no jobs file names (a run made
     by hand) counts as finished."""

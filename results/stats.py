@@ -26,7 +26,7 @@ import scipy.stats
 from rliable import library as rly
 from rliable import metrics
 
-from jobs import finished_log, job_of, results_jobs  # results/jobs.py
+from jobs import Job, finished_log, results_jobs  # results/jobs.py
 
 RESULTS = os.path.dirname(os.path.abspath(__file__))
 LAST_EPOCHS = 3     # 3 evaluations of 20 episodes each: 60 episodes per run instead of 20
@@ -104,23 +104,28 @@ def experiment_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
     return {m: [{k: v[:length] for k, v in run.items()} for run in runs] for m, runs in logs.items()}
 
 
-def progress(folder: str) -> tuple[int, int]:
-    """(finished, planned) runs of an experiment: of the jobs whose log lies in one of its method
-    folders (some are links to another experiment's), how many have finished."""
-    folder = os.path.realpath(folder)
-    linked = {os.path.realpath(d) for d in glob.glob(os.path.join(folder, "*")) if os.path.islink(d)}
-    logs = [log for log in results_jobs()
-            if os.path.dirname(os.path.dirname(log)) == folder or os.path.dirname(log) in linked]
-    return sum(finished_log(log) for log in logs), len(logs)
-
-
 def label(method: str) -> str:
     return LABELS.get(method, method)
 
 
+def experiment_jobs(folder: str) -> dict[str, Job]:
+    """The jobs (of results/jobs*.txt) whose logs make up an experiment, by log path: those that
+    write into its method folders, some of which link to another experiment's."""
+    folder = os.path.realpath(folder)
+    linked = {os.path.realpath(d) for d in glob.glob(os.path.join(folder, "*")) if os.path.islink(d)}
+    return {log: job for log, job in results_jobs().items()
+            if os.path.dirname(os.path.dirname(log)) == folder or os.path.dirname(log) in linked}
+
+
+def progress(folder: str) -> tuple[int, int]:
+    """(finished, planned) runs of an experiment."""
+    logs = experiment_jobs(folder)
+    return sum(finished_log(log) for log in logs), len(logs)
+
+
 def job_flags(folder: str) -> list[str]:
-    """The mhrl.py flags of an experiment's first run, from the jobs file that names its log."""
-    return job_of(sorted(glob.glob(os.path.join(folder, "*", "seed*.csv")))[0]).flags
+    """The mhrl.py flags of an experiment's first job (their --env and --eval-episodes are every run's)."""
+    return next(iter(experiment_jobs(folder).values())).flags
 
 
 def flag(folder: str, name: str) -> str:
