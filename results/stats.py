@@ -324,7 +324,8 @@ def interval_or_pending(scores: np.ndarray) -> str:
 
 
 def experiment_details(folder: str) -> list[str]:
-    """Per seed: first epoch with any success, evaluations with any success, and the planner's excess."""
+    """Per seed: first epoch with any success, evaluations with any success, the planner's excess and
+    the precision of the matrix products."""
     lines = []
     for method, runs in experiment_logs(folder).items():
         first = [str(int(np.argmax(run["success_rate"] > 0)) + 1) if (run["success_rate"] > 0).any() else "none"
@@ -336,6 +337,8 @@ def experiment_details(folder: str) -> list[str]:
             excess = ", ".join(f"{e:+.3f}" for e in planner_excess(runs))
             planner = ", ".join(f"{v:.2f}" for v in final_scores(runs, "planner_loss"))
             text += f"; worker_loss − planner_loss over the last {LAST_EPOCHS} epochs {excess} (planner_loss {planner})"
+        if "precision" in runs[0]:  # logs since the matrix-engine issue; a run keeps one precision throughout
+            text += f"; precision {', '.join('/'.join(sorted(set(run['precision']))) for run in runs)}"
         lines.append(text)
     return lines
 
