@@ -47,7 +47,7 @@ def plot_curves(folder: str) -> str:
         for axis, x in [(by_steps, steps), (by_minutes, minutes)]:
             # Each method drawn thinner than the one before, so that identical curves stay visible.
             line, = axis.plot(x, iqm, color=colour, ls=dashes, lw=3.0 - 0.5 * i, marker="o", ms=2.5,
-                              label=f"{stats.label(method)} ({len(runs)} seeds)")
+                              label=f"{stats.label(method)} ({len(runs)} seed{'s' * (len(runs) != 1)})")
             axis.fill_between(x, low, high, color=line.get_color(), alpha=0.15, lw=0)
         top, seeds = max(top, high.max()), seeds | {len(runs)}
     for axis in (by_steps, by_minutes):

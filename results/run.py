@@ -224,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     # include_dashboard only matters when ray.init starts a local instance; Ray Client takes no such option.
     ray.init(address=address, **({} if address.startswith("ray://") else {"include_dashboard": args.dashboard}))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # kill PID: stop as on Ctrl-C
+    # A background job of a non-interactive shell (`nohup run.py ... &` in a script) starts with SIGINT
+    # ignored, and Python keeps it so: take it back, so that `kill -INT` stops the batch there too.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     print(f"Ray: {int(ray.cluster_resources().get('CPU', 0))} CPUs, so as many runs at a time", flush=True)
     source_ref = ray.put(source)
     attempts = {job.name: 1 for job in todo}

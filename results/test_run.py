@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import csv
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -94,3 +96,27 @@ def test_a_job_with_minutes_is_finished_by_its_clock_and_a_resume_gets_what_the_
     assert fresh[fresh.index("--minutes") + 1] == "30" and "--resume" not in fresh
     line = run.Status([job], {job.name: 2}).line()
     assert "1 jobs end by --minutes" in line and "ETA" not in line  # no epoch count to make one from
+
+
+def test_sigint_stops_a_runner_started_with_sigint_ignored_as_a_background_job_of_a_script_is(tmp_path):
+    jobs_file = tmp_path / "jobs.txt"
+    jobs_file.write_text(f"slow/seed0.csv {TINY} --epochs 1000\n")
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    runner = subprocess.Popen(  # `nohup run.py ... &` from a non-interactive shell starts with SIGINT ignored
+        [sys.executable, RUNNER, str(jobs_file), "--runs-dir", str(tmp_path / "runs"), "--address", "local"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        deadline = time.time() + 300
+        while not os.path.exists(tmp_path / "slow" / "seed0.csv") and time.time() < deadline:
+            time.sleep(0.5)  # the run has logged an epoch: it is under way
+        runner.send_signal(signal.SIGINT)
+        out, _ = runner.communicate(timeout=120)  # Ray's wait returns to Python at least once a minute
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+    assert runner.returncode == 130 and "interrupted: the running jobs stop" in out, out
+    deadline = time.time() + 30
+    while still_running(str(tmp_path)) and time.time() < deadline:
+        time.sleep(0.5)
+    assert still_running(str(tmp_path)) == []
