@@ -4,7 +4,7 @@ Each line of a jobs file is "<log> <mhrl.py flags>", the log's path relative to 
 folder; `#` starts a comment. A job is finished when its log has every epoch it asks for (--epochs),
 or, for a job with --minutes M, M minutes of training in its wall_seconds column. The tables score
 finished logs only: while a study runs, the runner keeps each unfinished log up to date beside the
-finished ones. A log that no jobs file names is taken as it is.
+finished ones. A log that no jobs file names (a run made by hand) counts as finished.
 """
 from __future__ import annotations
 

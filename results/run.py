@@ -26,12 +26,9 @@ edited while a batch runs.
 from __future__ import annotations
 
 import argparse
-import csv
 import ctypes
-import dataclasses
 import fcntl
 import hashlib
-import io
 import os
 import shlex
 import signal
@@ -64,6 +61,7 @@ def mhrl_command(python: str, snapshot: str, job: Job, log: str, checkpoint: str
     return [python, snapshot, *job.flags, "--log", log, "--save", checkpoint, "--threads", "1"]
 
 
+# --- The task: one run of mhrl.py on one CPU of the cluster ------------------------------------------
 def die_with_parent():
     """A preexec_fn: the child gets SIGTERM when the Ray worker that started it dies, so that stopping
     the runner (or losing a node) leaves no orphaned training run. (mhrl's checkpoints are written
