@@ -738,10 +738,11 @@ class Agent:
         """Actions (n, A) in [-1, 1] for a batch of envs; with rng, the collection noise is added."""
         state, goal, quadrant = self.state_norm(raw_state), self.goal_norm(raw_goal), self.quadrant(raw_state)
         if self.hierarchical:
-            _, subgoal = refine_waypoints(self.critic, self.worker, self.planner, self.decoder,
-                                          state, goal, quadrant, self.s.hops)  # Alg. 3 lines 4-12
-            # Keep the decoded goal inside the range the worker saw its goals in.
-            goal = subgoal.clamp(-self.s.clip_normalised, self.s.clip_normalised)
+            # Alg. 3 lines 4-12. The decoded subgoal goes to the worker as it is, as in the planner's
+            # objective (Eq. 8): a clamp to the range of the worker's training goals would make acting
+            # differ from what the planner optimises (tutorial Sec. 8, item 2).
+            _, goal = refine_waypoints(self.critic, self.worker, self.planner, self.decoder,
+                                       state, goal, quadrant, self.s.hops)
         action = self.worker(state, goal, quadrant).numpy()  # Alg. 3 line 13
         if rng is None:
             return action
@@ -1137,9 +1138,8 @@ def planner_diagnostics(agent: Agent, episodes: list[dict], max_states: int = 50
     state, goal, quadrant = agent.state_norm(raw_state), agent.goal_norm(raw_goal), agent.quadrant(raw_state)
     networks = (critic, agent.worker, agent.planner, agent.decoder)
     objective = planner_objective(*networks, state, goal, quadrant, s.hops)
-    _, subgoal = refine_waypoints(*networks, state, goal, quadrant, s.hops)
-    subgoal = subgoal.clamp(-s.clip_normalised, s.clip_normalised)  # as Agent.act hands it to the worker
-    z1 = critic.encode_state_action(state, agent.worker(state, subgoal, quadrant))
+    _, subgoal = refine_waypoints(*networks, state, goal, quadrant, s.hops)  # as Agent.act gives it the worker
+    z1 = critic.encode_state_action(state, agent.worker(state, subgoal, quadrant))  # J's z1^(N)
     direct_q = -critic.latent_distance(z1, critic.encode_goal(state, goal))
     raw_subgoal = (subgoal * agent.goal_norm.std + agent.goal_norm.mean).numpy()
     return {"bound_gap": float((direct_q - objective).mean()),

@@ -447,9 +447,8 @@ def test_four_small_workers_have_fewer_parameters_than_one_capable_worker(env_id
 def test_one_hop_action_selection_is_algorithm_2():
     """Agent.act with hops = 1 and no noise returns Algorithm 2's action, written out line by line.
 
-    Agent.act clamps the decoded subgoal to +-clip_normalised (the range of the worker's training
-    goals); the same clamp is applied below after line 7, and the decoder is scaled up so that the
-    clamp binds on some rows (the test would miss it otherwise)."""
+    The decoder is scaled up so that decoded subgoals leave the normaliser's +-5 on many rows: the
+    worker gets them as they are (tutorial Sec. 8 item 2), and a clamp would fail the test."""
     info = env_info(6, 3, 2)
     torch.manual_seed(0)
     agent = mhrl.Agent(tiny_settings(agent="hier", hops=1), info)
@@ -467,9 +466,7 @@ def test_one_hop_action_selection_is_algorithm_2():
         z1 = critic.e1(torch.cat([s_t, a_est], -1))  # line 5
         z_sub = planner(z1, z_goal)  # line 6
         g_sub = decoder(z_sub)  # line 7
-        clip = agent.s.clip_normalised
-        assert (g_sub.abs() > clip).any(dim=1).float().mean() > 0.1  # the clamp binds on many rows
-        g_sub = g_sub.clamp(-clip, clip)
+        assert (g_sub.abs() > agent.s.clip_normalised).any(dim=1).float().mean() > 0.1
         a_t = worker(s_t, g_sub)  # line 8
     np.testing.assert_allclose(agent.act(raw_state, raw_goal), a_t.numpy(), rtol=0, atol=1e-6)
 
@@ -717,7 +714,7 @@ def test_planner_objective_is_eq_8_leg_by_leg(hops):
 def test_two_hop_action_selection_is_algorithm_3_written_out(worker):
     """Agent.act with N = 2 and no noise returns Algorithm 3's action, line by line: the first hop's
     worker is aimed at the final goal (tutorial Sec. 8 item 1), the second hop's at the decoded first
-    waypoint, and the action at the decoded second waypoint, clamped to +-5 (Sec. 8 item 2)."""
+    waypoint, and the action at the decoded second waypoint, unclamped even beyond +-5 (Sec. 8 item 2)."""
     info = env_info(6, 3, 2, has_quadrants=True)
     agent = prepared_agent(1, info, hops=2, worker=worker)
     with torch.no_grad():
@@ -736,7 +733,7 @@ def test_two_hop_action_selection_is_algorithm_3_written_out(worker):
         z_w2 = pi_hl(critic.e1(torch.cat([s_t, a_est], -1)), z_w1)  # lines 8-9
         g_subgoal = decoder(z_w2)  # line 12
         assert (g_subgoal.abs() > 5).any(1).float().mean() > 0.1
-        a_t = pi_ll(s_t, g_subgoal.clamp(-5.0, 5.0), quadrant)  # line 13
+        a_t = pi_ll(s_t, g_subgoal, quadrant)  # line 13
     np.testing.assert_allclose(agent.act(raw_state, raw_goal), a_t.numpy(), rtol=0, atol=1e-6)
     agent.hierarchical = False  # the flat baseline acts with pi_ll(s, g)
     np.testing.assert_allclose(agent.act(raw_state, raw_goal), pi_ll(s_t, g_final, quadrant).detach().numpy(),
@@ -1653,7 +1650,11 @@ def test_acting_flat_makes_a_hierarchical_agent_act_as_the_flat_baseline():
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_planner_diagnostics_bound_gap_is_nonnegative_for_mrn_and_subgoal_distances_are_in_goal_units(seed):
+def test_planner_diagnostics_bound_gap_is_eq_9s_gap_and_subgoal_distances_are_in_goal_units(seed):
+    """bound_gap is Q(z1^(N), z_g) - J with the z1^(N) of J itself (Eq. 8), written out here, and so
+    >= 0 on every state for an MRN critic, also when decoded subgoals leave the normaliser's +-5
+    (computing Q(z1, z_g) with a clamped subgoal, as mhrl once did, gave a different z1 and a
+    negative gap). The subgoal distances are those of the unclamped subgoal, un-normalised."""
     info = env_info()
     torch.manual_seed(seed)
     agent = mhrl.Agent(tiny_settings(agent="hier", hops=2), info)
@@ -1664,16 +1665,30 @@ def test_planner_diagnostics_bound_gap_is_nonnegative_for_mrn_and_subgoal_distan
                  "goal": np.repeat(rng.standard_normal((n, 1, 3)), T, 1).astype(np.float32),
                  "action": np.zeros((n, T, 2), np.float32)}]
     agent.goal_norm.mean, agent.goal_norm.std = torch.tensor([1.0, -2.0, 0.5]), torch.tensor([2.0, 0.5, 1.0])
-    constant = torch.tensor([0.5, -1.0, 9.0])  # the last coordinate beyond the +-5 clip
-    agent.decoder.forward = lambda z: constant.expand(z.shape[0], 3)
-    diagnostics = mhrl.planner_diagnostics(agent, episodes)
-    assert diagnostics["bound_gap"] >= -1e-5  # Eq. (9) applied N times, for any MRN weights
-    subgoal = np.array([0.5 * 2.0 + 1.0, -1.0 * 0.5 - 2.0, 5.0 * 1.0 + 0.5])  # clipped, then un-normalised
+    with torch.no_grad():
+        agent.decoder.net[-1].weight.mul_(200.0)  # decoded goals far beyond +-5
+    states = torch.from_numpy(episodes[0]["state"][:, :-1].reshape(-1, 6))
     goals = episodes[0]["goal"].reshape(-1, 3)
+    critic, worker, planner, decoder = agent.critic, agent.worker, agent.planner, agent.decoder
+    with torch.no_grad():
+        state, goal = agent.state_norm(states), agent.goal_norm(goals)
+        J = hand_eq_8(critic, worker, planner, decoder, state, goal, None, 2)
+        z_w = critic.e2(torch.cat([state, goal], -1))
+        z_g = z_w
+        z_w = planner(critic.e1(torch.cat([state, worker(state, goal)], -1)), z_w)
+        z_w = planner(critic.e1(torch.cat([state, worker(state, decoder(z_w))], -1)), z_w)
+        subgoal = decoder(z_w)
+        assert (subgoal.abs() > agent.s.clip_normalised).any(-1).float().mean() > 0.5
+        gap = -hand_distance(critic, critic.e1(torch.cat([state, worker(state, subgoal)], -1)), z_g) - J
+    assert float(gap.min()) >= -1e-5  # Eq. (9) applied N times, for any MRN weights
+    diagnostics = mhrl.planner_diagnostics(agent, episodes)
+    assert diagnostics["bound_gap"] == pytest.approx(float(gap.mean()), rel=1e-4, abs=1e-5)
+    raw_subgoal = (subgoal * agent.goal_norm.std + agent.goal_norm.mean).numpy()
     achieved = episodes[0]["achieved_goal"][:, :-1].reshape(-1, 3)
-    assert diagnostics["subgoal_to_goal"] == pytest.approx(np.linalg.norm(subgoal - goals, axis=-1).mean(), rel=1e-5)
-    assert diagnostics["subgoal_to_achieved"] == pytest.approx(np.linalg.norm(subgoal - achieved, axis=-1).mean(),
-                                                               rel=1e-5)
+    assert diagnostics["subgoal_to_goal"] == pytest.approx(np.linalg.norm(raw_subgoal - goals, axis=-1).mean(),
+                                                           rel=1e-5)
+    assert diagnostics["subgoal_to_achieved"] == pytest.approx(
+        np.linalg.norm(raw_subgoal - achieved, axis=-1).mean(), rel=1e-5)
 
 
 def test_the_log_has_the_planners_diagnostics_for_hier_and_leaves_them_empty_for_flat(tmp_path, capsys):

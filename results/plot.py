@@ -2,6 +2,7 @@
 
     python results/plot.py curves results/exp1_pointmaze_small ...   # -> results/exp1_pointmaze_small.png, ...
     python results/plot.py subgoals CHECKPOINT.pt results/pointmaze_subgoals.png [--episodes 4 --measure 20]
+    python results/plot.py fetch-subgoals results/fetchpush_subgoals.png CHECKPOINT.pt ... [--episodes 50]
 
 An experiment folder holds one sub-folder per method, each with one CSV per seed (seed0.csv, ...).
 Curves: success rate against env steps (left) and against wall-clock minutes (right), the line the
@@ -100,8 +101,7 @@ def subgoal_episode(trainer, seed: int) -> dict:
             state, goal = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
             latent, _ = mhrl.refine_waypoints(agent.critic, agent.worker, agent.planner, agent.decoder,
                                               state, goal, agent.quadrant(raw_state), s.hops)
-            decoded = [agent.decoder(z).clamp(-s.clip_normalised, s.clip_normalised)
-                       * agent.goal_norm.std + agent.goal_norm.mean for z in latent[1:]]
+            decoded = [agent.decoder(z) * agent.goal_norm.std + agent.goal_norm.mean for z in latent[1:]]
             waypoints.append(np.concatenate([d.numpy() for d in decoded]))
             obs, _, _, _, info = env.step(agent.act(raw_state, raw_goal)[0] * trainer.info.max_action)
             path.append(obs["achieved_goal"].copy())
@@ -191,6 +191,104 @@ def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 2
     print(f"wrote {out}")
 
 
+def decoded_subgoals(agent, episodes: list[dict]) -> dict:
+    """At every step of the episodes: the state, the goal, the achieved goal and the worker's subgoal
+    D(z_w^(N)) (Alg. 3, un-normalised), each (steps, dim)."""
+    import torch
+    import mhrl
+
+    def steps(key: str) -> np.ndarray:
+        values = [e[key] if key == "goal" else e[key][:, :-1] for e in episodes]  # goal: one per action
+        return np.concatenate([v.reshape(-1, v.shape[-1]) for v in values])
+
+    state, goal = steps("state"), steps("goal")
+    with torch.no_grad():
+        _, subgoal = mhrl.refine_waypoints(agent.critic, agent.worker, agent.planner, agent.decoder,
+                                           agent.state_norm(state), agent.goal_norm(goal), None, agent.s.hops)
+    return {"state": state, "goal": goal, "achieved": steps("achieved_goal"),
+            "subgoal": (subgoal * agent.goal_norm.std + agent.goal_norm.mean).numpy()}
+
+
+def push_frame(goal: np.ndarray, achieved: np.ndarray, **points: np.ndarray) -> dict:
+    """Points (steps, 3) in a frame that follows the push, at the steps where the object is still more
+    than 0.05 m (the success threshold) from the goal: origin at the object, x' along the table from
+    the object towards the goal, y' across (to the left), z' height above the goal (FetchPush's goals
+    lie on the table: the centre of the resting 5 cm cube, 0.025 m above the table top).
+    Returns the goal and each of the points in that frame, in metres."""
+    away = np.linalg.norm(goal - achieved, axis=-1) > 0.05
+    goal, achieved = goal[away], achieved[away]
+    along = goal[:, :2] - achieved[:, :2]
+    along /= np.maximum(np.linalg.norm(along, axis=-1, keepdims=True), 1e-9)
+    across = np.stack([-along[:, 1], along[:, 0]], -1)
+
+    def frame(point: np.ndarray) -> np.ndarray:
+        offset = point[:, :2] - achieved[:, :2]
+        return np.stack([(offset * along).sum(-1), (offset * across).sum(-1), point[:, 2] - goal[:, 2]], -1)
+
+    return {"goal": frame(goal), **{name: frame(point[away]) for name, point in points.items()}}
+
+
+def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) -> None:
+    """Where a hierarchical FetchPush agent's subgoals lie relative to the object and the goal: for
+    each checkpoint, its evaluation episodes (the seeds of mhrl.py --eval) in the frame of push_frame,
+    seen from above and from the side; the medians are printed and in the titles."""
+    sys.path.insert(0, ROOT)
+    import dataclasses
+    import mhrl
+
+    figure, axes = plt.subplots(len(checkpoints), 2, figsize=(10, 3.6 * len(checkpoints)), squeeze=False)
+    print("| checkpoint | success | steps | goal ahead (m) | subgoal ahead (m) | subgoal across, abs (m) | "
+          "subgoal height (m) | subgoals below the table top |")
+    print("|---|---|---|---|---|---|---|---|")
+    for (top, side), path in zip(axes, checkpoints):
+        state = mhrl.load_checkpoint(path)
+        settings = dataclasses.replace(mhrl.settings_from_checkpoint(state), eval_episodes=n_episodes, threads=1)
+        if settings.agent != "hier" or not settings.env.startswith("FetchPush"):
+            raise SystemExit(f"fetch-subgoals: {path} is not a hierarchical FetchPush checkpoint")
+        trainer = mhrl.Trainer(settings)
+        try:
+            mhrl.restore(trainer, state, path, training=False)
+            trainer.open_envs()
+            episodes: list[dict] = []
+            success = mhrl.evaluate(trainer.agent, trainer.eval_envs, trainer.info, n_episodes,
+                                    np.random.default_rng([settings.seed, 2]), episodes)
+            steps = decoded_subgoals(trainer.agent, episodes)
+            points = push_frame(steps["goal"], steps["achieved"], subgoal=steps["subgoal"], gripper=steps["state"][:, :3])
+        finally:
+            trainer.close()
+        goal, subgoal, gripper = points["goal"], points["subgoal"], points["gripper"]
+        below = float(np.mean(subgoal[:, 2] < -0.025))  # the object's centre sits 0.025 m above the table
+        name = os.path.basename(path)[:-3]
+        medians = (np.median(goal[:, 0]), np.median(subgoal[:, 0]), np.median(np.abs(subgoal[:, 1])),
+                   np.median(subgoal[:, 2]))
+        print(f"| {name} | {success:.2f} | {len(goal)} | " + " | ".join(f"{m:.3f}" for m in medians) + f" | {below:.2f} |")
+        show = np.random.default_rng(0).permutation(len(goal))[:1500]
+        for axis, (i, j), ylabel in [(top, (0, 1), "across (m)"), (side, (0, 2), "height above the goal (m)")]:
+            axis.scatter(gripper[show, i], gripper[show, j], s=3, color="0.6", label="gripper")
+            axis.scatter(subgoal[show, i], subgoal[show, j], s=3, color="tab:green", label="worker's subgoal")
+            axis.scatter(goal[show, i], goal[show, j], s=8, marker="x", color="tab:red", label="goal")
+            axis.scatter([0], [0], s=60, marker="s", color="k", label="object")
+            axis.axhline(0, color="0.3", lw=0.8, ls=":")
+            axis.set_xlabel("ahead: from the object towards the goal (m)")
+            axis.set_ylabel(ylabel)
+            axis.grid(alpha=0.3)
+        side.axhline(-0.025, color="k", lw=1.2, label="table top")
+        top.set_aspect("equal", adjustable="datalim")
+        top.set_title(f"{name}, epoch {state['training']['epoch']}: success {success:.2f} over {n_episodes} "
+                      f"episodes\nfrom above; median subgoal {medians[1]:.2f} m ahead (goal {medians[0]:.2f}), "
+                      f"{medians[2]:.2f} m across", fontsize=8.5)
+        side.set_title(f"from the side; median subgoal height {medians[3]:+.2f} m, "
+                       f"{below:.0%} below the table top", fontsize=8.5)
+    axes[0, 0].legend(fontsize=7, loc="upper left")
+    figure.suptitle("FetchPush: the worker's subgoals D(z_w^(N)) at every evaluation step with the object not yet "
+                    "at the goal,\nin a frame that moves with the push (object at 0, the goal straight ahead)",
+                    fontsize=9.5)
+    figure.tight_layout()
+    figure.savefig(out, dpi=110)
+    plt.close(figure)
+    print(f"wrote {out}")
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -201,9 +299,15 @@ if __name__ == "__main__":
     subgoals.add_argument("out")
     subgoals.add_argument("--episodes", type=int, default=4, help="episodes drawn, a row each [4]")
     subgoals.add_argument("--measure", type=int, default=20, help="episodes the wall statistics count [20]")
+    fetch = commands.add_parser("fetch-subgoals", help="where the worker's subgoals lie, hierarchical FetchPush checkpoints")
+    fetch.add_argument("out")
+    fetch.add_argument("checkpoints", nargs="+")
+    fetch.add_argument("--episodes", type=int, default=50, help="evaluation episodes per checkpoint [50]")
     args = parser.parse_args()
     if args.command == "curves":
         for folder in args.folders:
             plot_curves(folder)
-    else:
+    elif args.command == "subgoals":
         plot_subgoals(args.checkpoint, args.out, args.episodes, args.measure)
+    else:
+        plot_fetch_subgoals(args.checkpoints, args.out, args.episodes)

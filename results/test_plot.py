@@ -49,3 +49,22 @@ def test_a_subgoal_at_the_goal_behind_a_wall_is_never_reachable_and_one_beside_t
         assert measured["goal_behind_wall"] == 1.0 and measured["steps"] == steps
         assert measured["subgoal_reachable_when_goal_behind_wall"] == reachable
         assert measured["waypoints_in_walls"] == 0.0 and 0.0 < measured["map_in_walls"] < 1.0
+
+
+def test_the_push_frame_puts_the_object_at_0_the_goal_straight_ahead_and_left_at_positive_across():
+    """FetchPush subgoal figure: the frame of a step follows its own push, whatever its direction."""
+    rng = np.random.default_rng(0)
+    achieved = np.column_stack([rng.uniform(1.0, 1.5, 50), rng.uniform(0.5, 1.0, 50), np.full(50, 0.425)])
+    heading = rng.uniform(-np.pi, np.pi, 50)
+    distance = rng.uniform(0.06, 0.3, 50)
+    direction = np.column_stack([np.cos(heading), np.sin(heading), np.zeros(50)])
+    goal = achieved + distance[:, None] * direction
+    goal[:10] = achieved[:10] + 0.04 * direction[:10]  # already within the success threshold: left out
+    left = np.column_stack([-np.sin(heading), np.cos(heading), np.zeros(50)])  # 90 degrees anticlockwise
+    point = achieved + 0.5 * (goal - achieved) + 0.1 * left + np.array([0.0, 0.0, -0.2])
+    framed = plot.push_frame(goal, achieved, point=point, object=achieved)
+    assert len(framed["goal"]) == 40
+    np.testing.assert_allclose(framed["goal"], np.column_stack([distance[10:], np.zeros((40, 2))]), atol=1e-9)
+    np.testing.assert_allclose(framed["object"], np.zeros((40, 3)), atol=1e-9)
+    np.testing.assert_allclose(framed["point"], np.column_stack([distance[10:] / 2, np.full(40, 0.1), np.full(40, -0.2)]),
+                               atol=1e-9)
