@@ -283,7 +283,7 @@ def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) 
     figure.suptitle("FetchPush: the worker's subgoals D(z_w^(N)) at every evaluation step with the object not yet "
                     "at the goal,\nin a frame that moves with the push (object at 0, the goal straight ahead)",
                     fontsize=9.5)
-    figure.tight_layout()
+    figure.tight_layout(rect=(0, 0, 1, 1 - 0.7 / figure.get_figheight()))  # room for the two-line title
     figure.savefig(out, dpi=110)
     plt.close(figure)
     print(f"wrote {out}")
