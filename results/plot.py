@@ -280,6 +280,7 @@ def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) 
         side.set_title(f"from the side; median subgoal height {medians[3]:+.2f} m, "
                        f"{below:.0%} below the table top", fontsize=8.5)
     axes[0, 0].legend(fontsize=7, loc="upper left")
+    axes[0, 1].legend(*[x[-1:] for x in axes[0, 1].get_legend_handles_labels()], fontsize=7, loc="lower right")
     figure.suptitle("FetchPush: the worker's subgoals D(z_w^(N)) at every evaluation step with the object not yet "
                     "at the goal,\nin a frame that moves with the push (object at 0, the goal straight ahead)",
                     fontsize=9.5)
