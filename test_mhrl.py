@@ -1673,11 +1673,10 @@ def test_planner_diagnostics_bound_gap_is_eq_9s_gap_and_subgoal_distances_are_in
     with torch.no_grad():
         state, goal = agent.state_norm(states), agent.goal_norm(goals)
         J = hand_eq_8(critic, worker, planner, decoder, state, goal, None, 2)
-        z_w = critic.e2(torch.cat([state, goal], -1))
-        z_g = z_w
-        z_w = planner(critic.e1(torch.cat([state, worker(state, goal)], -1)), z_w)
-        z_w = planner(critic.e1(torch.cat([state, worker(state, decoder(z_w))], -1)), z_w)
-        subgoal = decoder(z_w)
+        z_g = critic.e2(torch.cat([state, goal], -1))  # z_w^(0)
+        z_w1 = planner(critic.e1(torch.cat([state, worker(state, goal)], -1)), z_g)
+        z_w2 = planner(critic.e1(torch.cat([state, worker(state, decoder(z_w1))], -1)), z_w1)
+        subgoal = decoder(z_w2)  # D(z_w^(N)), N = 2
         assert (subgoal.abs() > agent.s.clip_normalised).any(-1).float().mean() > 0.5
         gap = -hand_distance(critic, critic.e1(torch.cat([state, worker(state, subgoal)], -1)), z_g) - J
     assert float(gap.min()) >= -1e-5  # Eq. (9) applied N times, for any MRN weights

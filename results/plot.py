@@ -193,7 +193,7 @@ def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 2
 
 def decoded_subgoals(agent, episodes: list[dict]) -> dict:
     """At every step of the episodes: the state, the goal, the achieved goal and the worker's subgoal
-    D(z_w^(N)) (Alg. 3, un-normalised), each (steps, dim)."""
+    D(z_w^(N)) (Alg. 3), un-normalised and as the worker gets it (normalised), each (steps, dim)."""
     import torch
     import mhrl
 
@@ -204,8 +204,9 @@ def decoded_subgoals(agent, episodes: list[dict]) -> dict:
     state, goal = steps("state"), steps("goal")
     with torch.no_grad():
         _, subgoal = mhrl.refine_waypoints(agent.critic, agent.worker, agent.planner, agent.decoder,
-                                           agent.state_norm(state), agent.goal_norm(goal), None, agent.s.hops)
-    return {"state": state, "goal": goal, "achieved": steps("achieved_goal"),
+                                           agent.state_norm(state), agent.goal_norm(goal), agent.quadrant(state),
+                                           agent.s.hops)
+    return {"state": state, "goal": goal, "achieved": steps("achieved_goal"), "subgoal_normalised": subgoal.numpy(),
             "subgoal": (subgoal * agent.goal_norm.std + agent.goal_norm.mean).numpy()}
 
 

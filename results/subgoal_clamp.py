@@ -30,6 +30,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import mhrl  # noqa: E402
+from plot import decoded_subgoals  # noqa: E402  (results/plot.py, beside this file)
 
 RUNS = os.path.expanduser("~/mhrl-runs")
 DEFAULT = ["jobs_exp1_authors/*hier*.pt", "jobs_exp1_pointmaze_laptop/*hier*.pt", "jobs_laptop_targets/*hier*.pt"]
@@ -53,6 +54,7 @@ def clamped_subgoals(clip: float):
 
 
 def episode_successes(trainer: mhrl.Trainer, n: int, episodes_out: list) -> np.ndarray:
+    """mhrl.evaluate's loop, keeping each episode's success (0 or 1) for the paired difference."""
     rng, successes = np.random.default_rng([trainer.s.seed, 2]), []  # the seeds of mhrl.py --eval
     while len(successes) < n:
         episodes, success = mhrl.run_episodes(trainer.agent, trainer.eval_envs, trainer.info, rng, explore=False)
@@ -61,16 +63,11 @@ def episode_successes(trainer: mhrl.Trainer, n: int, episodes_out: list) -> np.n
     return np.asarray(successes[:n], dtype=np.float64)
 
 
-@torch.no_grad()
 def subgoal_range(agent: mhrl.Agent, episodes: list[dict], clip: float) -> tuple[float, float]:
     """Share of the episodes' states whose decoded subgoal has a coordinate beyond +-clip, and the
     largest |coordinate| (normalised units)."""
-    raw_state = np.concatenate([e["state"][:, :-1].reshape(-1, e["state"].shape[-1]) for e in episodes])
-    raw_goal = np.concatenate([e["goal"].reshape(-1, e["goal"].shape[-1]) for e in episodes])
-    state, goal = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
-    _, subgoal = mhrl.refine_waypoints(agent.critic, agent.worker, agent.planner, agent.decoder,
-                                       state, goal, agent.quadrant(raw_state), agent.s.hops)
-    return float((subgoal.abs() > clip).any(-1).float().mean()), float(subgoal.abs().max())
+    subgoal = np.abs(decoded_subgoals(agent, episodes)["subgoal_normalised"])
+    return float((subgoal > clip).any(-1).mean()), float(subgoal.max())
 
 
 def measure(path: str, n: int) -> str:
