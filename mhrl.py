@@ -406,6 +406,11 @@ class Normaliser:
         x = torch.as_tensor(x, dtype=torch.float32).clamp(-self.clip_raw, self.clip_raw)
         return ((x - self.mean) / self.std).clamp(-self.clip_normalised, self.clip_normalised)
 
+    def denormalise(self, x: torch.Tensor) -> torch.Tensor:
+        """The inverse of the normalisation inside the clips: x std + mean, e.g. a decoded subgoal in
+        the env's goal coordinates."""
+        return x * self.std + self.mean
+
     def state_dict(self) -> dict:
         return {"sum": torch.from_numpy(self.sum), "sumsq": torch.from_numpy(self.sumsq), "count": self.count}
 
@@ -644,8 +649,8 @@ def decoder_loss(decoded_goal: torch.Tensor, goal: torch.Tensor) -> torch.Tensor
 
 
 def refine_waypoints(critic: LatentCritic, worker: Worker, planner: Planner, decoder: Decoder,
-                     state: torch.Tensor, goal: torch.Tensor, quadrant, hops: int,
-                     z_goal: Optional[torch.Tensor] = None, first_context: Optional[torch.Tensor] = None):
+                     state: torch.Tensor, goal: torch.Tensor, hops: int, quadrant: Optional[torch.Tensor] = None,
+                     *, z_goal: Optional[torch.Tensor] = None, first_context: Optional[torch.Tensor] = None):
     """Iterative subgoal refinement, Eqs. (5)-(7) with the context re-estimated at every hop (App. A.2).
 
     z_w^(0) = e2(s, g); for i = 1..N: z1 = e1(s, pi_ll(s, g_w)), z_w^(i) = pi_hl(z1, z_w^(i-1)),
@@ -666,16 +671,16 @@ def refine_waypoints(critic: LatentCritic, worker: Worker, planner: Planner, dec
 
 
 def planner_objective(critic: LatentCritic, worker: Worker, planner: Planner, decoder: Decoder,
-                      state: torch.Tensor, goal: torch.Tensor, quadrant, hops: int,
-                      z_goal: Optional[torch.Tensor] = None, first_context: Optional[torch.Tensor] = None,
+                      state: torch.Tensor, goal: torch.Tensor, hops: int, quadrant: Optional[torch.Tensor] = None,
+                      *, z_goal: Optional[torch.Tensor] = None, first_context: Optional[torch.Tensor] = None,
                       goal_heads=None) -> torch.Tensor:
     """Eq. (8): J = Q(z1, z_w^(N)) + sum_i Q(z_w^(i), z_w^(i-1)), (B,); Eq. (1) when hops = 1.
 
     z1 in the first term is the context re-estimated with the worker aimed at the last waypoint.
     By Eq. (9) applied N times, J <= Q(z1, z_w^(0)) for that same z1.
     """
-    waypoints, subgoal = refine_waypoints(critic, worker, planner, decoder, state, goal, quadrant, hops,
-                                          z_goal, first_context)
+    waypoints, subgoal = refine_waypoints(critic, worker, planner, decoder, state, goal, hops, quadrant,
+                                          z_goal=z_goal, first_context=first_context)
     heads = [goal_heads if goal_heads is not None else critic.heads(waypoints[0])]
     heads += [critic.heads(z_w) for z_w in waypoints[1:]]  # each waypoint's heads once, used twice
     objective = sum(-critic.distance_between_heads(heads[i], heads[i - 1]) for i in range(1, hops + 1))
@@ -742,7 +747,7 @@ class Agent:
             # objective (Eq. 8): a clamp to the range of the worker's training goals would make acting
             # differ from what the planner optimises (tutorial Sec. 8, item 2).
             _, goal = refine_waypoints(self.critic, self.worker, self.planner, self.decoder,
-                                       state, goal, quadrant, self.s.hops)
+                                       state, goal, self.s.hops, quadrant)
         action = self.worker(state, goal, quadrant).numpy()  # Alg. 3 line 13
         if rng is None:
             return action
@@ -819,7 +824,8 @@ class Agent:
                 # z1 = e1(s, pi_ll(s, g)) is the first context, without gradient (App. A.2).
                 with frozen(worker, self.decoder):
                     objective = planner_objective(critic, worker, self.planner, self.decoder, state, goal,
-                                                  quadrant, s.hops, z_goal, z1.detach(), goal_heads)
+                                                  s.hops, quadrant, z_goal=z_goal, first_context=z1.detach(),
+                                                  goal_heads=goal_heads)
                 l_planner = -objective.mean()
                 self._step("planner", l_planner)
                 losses["planner_loss"] = l_planner.detach()
@@ -1137,11 +1143,11 @@ def planner_diagnostics(agent: Agent, episodes: list[dict], max_states: int = 50
     raw_state, raw_goal, achieved = raw_state[pick], raw_goal[pick], achieved[pick]
     state, goal, quadrant = agent.state_norm(raw_state), agent.goal_norm(raw_goal), agent.quadrant(raw_state)
     networks = (critic, agent.worker, agent.planner, agent.decoder)
-    objective = planner_objective(*networks, state, goal, quadrant, s.hops)
-    _, subgoal = refine_waypoints(*networks, state, goal, quadrant, s.hops)  # as Agent.act gives it the worker
+    objective = planner_objective(*networks, state, goal, s.hops, quadrant)
+    _, subgoal = refine_waypoints(*networks, state, goal, s.hops, quadrant)  # as Agent.act gives it the worker
     z1 = critic.encode_state_action(state, agent.worker(state, subgoal, quadrant))  # J's z1^(N)
     direct_q = -critic.latent_distance(z1, critic.encode_goal(state, goal))
-    raw_subgoal = (subgoal * agent.goal_norm.std + agent.goal_norm.mean).numpy()
+    raw_subgoal = agent.goal_norm.denormalise(subgoal).numpy()
     return {"bound_gap": float((direct_q - objective).mean()),
             "subgoal_to_goal": float(np.linalg.norm(raw_subgoal - raw_goal, axis=-1).mean()),
             "subgoal_to_achieved": float(np.linalg.norm(raw_subgoal - achieved, axis=-1).mean())}
@@ -1357,6 +1363,24 @@ def restore(trainer: Trainer, state: dict, path: str, training: bool = True) -> 
         raise UsageError(f"checkpoint '{path}' cannot be loaded: {describe(error)}") from None
 
 
+def load_trained(path: str, state: Optional[dict] = None, **changes) -> "Trainer":
+    """The trained agent of a checkpoint, in a Trainer built from the checkpoint's own settings with
+    `changes` (e.g. eval_episodes=100, threads=1), networks and normalisers loaded and checked by
+    `restore`. Its epoch is the checkpoint's. `state` is the checkpoint if already read with
+    load_checkpoint(path). The caller opens the envs it needs (open_envs) and closes the trainer."""
+    state = load_checkpoint(path) if state is None else state
+    settings = dataclasses.replace(settings_from_checkpoint(state), **changes)
+    check_settings(settings)
+    trainer = Trainer(settings)
+    try:
+        restore(trainer, state, path, training=False)
+    except BaseException:
+        trainer.close()
+        raise
+    trainer.epoch = state["training"]["epoch"]
+    return trainer
+
+
 def write_csv(path: str, rows: list[dict]) -> None:
     """The whole log at once (empty for a new run; a resumed run's rows), by rename: never half written."""
     temporary = f"{path}.tmp{os.getpid()}"
@@ -1528,6 +1552,16 @@ def signals_deferred():
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
+def parent_death_signal(signum: int) -> Callable[[], None]:
+    """A function that makes the Linux kernel send `signum` to the process calling it when that
+    process's parent dies, however it dies (prctl PR_SET_PDEATHSIG); a no-op elsewhere. libc is
+    loaded here, so that a child that calls it between fork and exec only makes the system call."""
+    if not sys.platform.startswith("linux"):
+        return lambda: None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    return lambda: prctl(1, int(signum))  # 1 = PR_SET_PDEATHSIG
+
+
 def quiet_child_process() -> None:
     """First thing in every env worker process (ShardedVectorEnv's, AsyncVectorEnv's). Ctrl-C reaches
     the terminal's whole process group, but only the main process acts on it: it stops and closes
@@ -1537,9 +1571,8 @@ def quiet_child_process() -> None:
     ShardedVectorEnv's workers exit when their pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError, AttributeError):
-            ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))  # 1 = PR_SET_PDEATHSIG
+    with contextlib.suppress(OSError, AttributeError):
+        parent_death_signal(signal.SIGKILL)()
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
 
@@ -1694,16 +1727,18 @@ EVAL_TAKES = {"eval", "eval_episodes", "seed", "episodes", "vector", "threads", 
 def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
     state = load_checkpoint(settings.eval)
     saved = settings_from_checkpoint(state)
-    ignored = sorted(given - EVAL_TAKES)
-    if ignored:  # the checkpoint's own settings make the agent: say so rather than ignore the flag
+    # The checkpoint's own settings make the agent: a flag that would change them is refused rather
+    # than ignored; one that repeats them (--env of the checkpoint's env) is harmless.
+    conflicting = sorted(n for n in given - EVAL_TAKES if getattr(settings, n) != getattr(saved, n))
+    if conflicting:
+        name = conflicting[0]
         takes = ", ".join("--" + n.replace("_", "-") for n in sorted(EVAL_TAKES - {"eval"}))
-        raise UsageError(f"--{ignored[0].replace('_', '-')} does nothing with --eval, which evaluates the "
-                         f"checkpoint as saved (it takes {takes})")
-    saved = dataclasses.replace(saved, eval_episodes=settings.eval_episodes, seed=settings.seed,
-                                **{n: getattr(settings, n) for n in ("episodes", "vector", "precision") if n in given})
-    trainer = Trainer(saved)
+        raise UsageError(f"--{name.replace('_', '-')} {getattr(settings, name)} differs from the checkpoint's "
+                         f"{getattr(saved, name)}: --eval evaluates the checkpoint as saved (it takes {takes})")
+    trainer = load_trained(settings.eval, state, eval_episodes=settings.eval_episodes, seed=settings.seed,
+                           **{n: getattr(settings, n) for n in ("episodes", "vector", "precision") if n in given})
+    saved = trainer.s
     try:
-        restore(trainer, state, settings.eval, training=False)
         trainer.open_envs()
         success = evaluate(trainer.agent, trainer.eval_envs, trainer.info, saved.eval_episodes,
                            np.random.default_rng([saved.seed, 2]))

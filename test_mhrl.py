@@ -135,7 +135,7 @@ def test_mrn_distance_can_be_asymmetric_and_only_through_its_asymmetric_heads():
 # --------------------------------------------------------------------------------------------------
 def direct_value(critic, worker, planner, decoder, state, goal, hops, quadrant=None, first_context=None):
     """Q(z1, z_w^(0)) with z1 = e1(s, pi_ll(s, D(z_w^(N)))), the context planner_objective ends with."""
-    waypoints, subgoal = mhrl.refine_waypoints(critic, worker, planner, decoder, state, goal, quadrant, hops,
+    waypoints, subgoal = mhrl.refine_waypoints(critic, worker, planner, decoder, state, goal, hops, quadrant,
                                                first_context=first_context)
     z1_final = critic.encode_state_action(state, worker(state, subgoal, quadrant))
     return -critic.latent_distance(z1_final, waypoints[0])
@@ -151,7 +151,7 @@ def test_n_hop_objective_never_exceeds_direct_q(hops):
         optimiser = torch.optim.Adam(planner.parameters(), lr=1e-2)
         for step in range(31):
             with mhrl.frozen(critic, worker, decoder):
-                objective = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, None, hops,
+                objective = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, hops, None,
                                                    first_context=first_context)
             if step % 10 == 0:  # the bound holds whatever the planner outputs, trained or not
                 with torch.no_grad():
@@ -171,7 +171,7 @@ def adversarial_excess(critic_kind: str) -> float:
     heads = critic.f if critic_kind == "concat" else torch.nn.ModuleList([critic.phi, critic.h])
     optimiser = torch.optim.Adam(heads.parameters(), lr=1e-2)
     for step in range(101):
-        excess = (mhrl.planner_objective(critic, worker, planner, decoder, state, goal, None, 2)
+        excess = (mhrl.planner_objective(critic, worker, planner, decoder, state, goal, 2)
                   - direct_value(critic, worker, planner, decoder, state, goal, 2))
         if step == 100:
             return excess.max().item()
@@ -299,7 +299,7 @@ def test_planner_step_under_freeze_moves_only_the_planner():
     before = {m: snapshot(m) for m in (critic, worker, planner, decoder)}
     optimiser = torch.optim.Adam(planner.parameters(), lr=1e-3)
     with mhrl.frozen(critic, worker, decoder):
-        objective = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, None, 2)
+        objective = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, 2)
     (-objective.mean()).backward()
     optimiser.step()
     for m in (critic, worker, decoder):
@@ -699,13 +699,13 @@ def test_planner_objective_is_eq_8_leg_by_leg(hops):
     critic, worker, planner, decoder = random_networks(1)
     state, goal = torch.randn(32, 6), torch.randn(32, 3)
     with torch.no_grad():
-        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, None, hops)
+        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, hops)
         torch.testing.assert_close(got, hand_eq_8(critic, worker, planner, decoder, state, goal, None, hops),
                                    rtol=1e-5, atol=1e-5)
         context = torch.randn(32, 32).relu()
         z_goal = critic.encode_goal(state, goal)
-        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, None, hops, z_goal, context,
-                                     critic.heads(z_goal))
+        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, hops, None, z_goal=z_goal,
+                                     first_context=context, goal_heads=critic.heads(z_goal))
         torch.testing.assert_close(got, hand_eq_8(critic, worker, planner, decoder, state, goal, None, hops, context),
                                    rtol=1e-5, atol=1e-5)
 
@@ -1002,13 +1002,15 @@ def test_a_reader_that_stops_reading_ends_the_run_quietly_with_exit_code_141(tmp
     assert run.returncode == 141 and err == b"", err.decode()
 
 
-def test_eval_refuses_a_flag_it_would_ignore_and_takes_the_precision_it_is_given(capsys, finished_run):
-    checkpoint, _ = finished_run
-    rc, _, err = run_main(capsys, ["--eval", str(checkpoint), "--hidden", "16", "--threads", "1"])
-    assert rc == 2 and one_error_line(err).startswith("mhrl.py: error: --hidden does nothing with --eval"), err
-    rc, out, err = run_main(capsys, ["--eval", str(checkpoint), "--precision", "bf16", "--eval-episodes", "2",
-                                     "--threads", "1"])
-    assert rc == 0 and "success rate" in out, err
+def test_eval_refuses_a_flag_that_conflicts_with_the_checkpoint_and_takes_one_that_repeats_it(capsys, finished_run):
+    checkpoint, _ = finished_run  # a FetchPush run with --hidden 16
+    rc, _, err = run_main(capsys, ["--eval", str(checkpoint), "--hidden", "32", "--threads", "1"])
+    assert rc == 2 and one_error_line(err).startswith("mhrl.py: error: --hidden 32 differs from the checkpoint's 16"), err
+    rc, _, err = run_main(capsys, ["--eval", str(checkpoint), "--env", "FetchSlide-v4", "--threads", "1"])
+    assert rc == 2 and "--env FetchSlide-v4 differs from the checkpoint's FetchPush-v4" in err, err
+    rc, out, err = run_main(capsys, ["--eval", str(checkpoint), "--env", "FetchPush-v4", "--hidden", "16",
+                                     "--precision", "bf16", "--eval-episodes", "2", "--threads", "1"])
+    assert rc == 0 and "FetchPush-v4 hier agent, small worker, epoch 1: success rate" in out, err
 
 
 # --------------------------------------------------------------------------------------------------

@@ -100,7 +100,7 @@ def subgoal_episode(trainer, seed: int) -> dict:
             raw_state, raw_goal = obs["observation"][None], obs["desired_goal"][None]
             state, goal = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
             latent, _ = mhrl.refine_waypoints(agent.critic, agent.worker, agent.planner, agent.decoder,
-                                              state, goal, agent.quadrant(raw_state), s.hops)
+                                              state, goal, s.hops, agent.quadrant(raw_state))
             decoded = [agent.decoder(z) * agent.goal_norm.std + agent.goal_norm.mean for z in latent[1:]]
             waypoints.append(np.concatenate([d.numpy() for d in decoded]))
             obs, _, _, _, info = env.step(agent.act(raw_state, raw_goal)[0] * trainer.info.max_action)
@@ -204,8 +204,8 @@ def decoded_subgoals(agent, episodes: list[dict]) -> dict:
     state, goal = steps("state"), steps("goal")
     with torch.no_grad():
         _, subgoal = mhrl.refine_waypoints(agent.critic, agent.worker, agent.planner, agent.decoder,
-                                           agent.state_norm(state), agent.goal_norm(goal), agent.quadrant(state),
-                                           agent.s.hops)
+                                           agent.state_norm(state), agent.goal_norm(goal), agent.s.hops,
+                                           agent.quadrant(state))
     return {"state": state, "goal": goal, "achieved": steps("achieved_goal"), "subgoal_normalised": subgoal.numpy(),
             "subgoal": (subgoal * agent.goal_norm.std + agent.goal_norm.mean).numpy()}
 
