@@ -11,10 +11,13 @@ the critic towards triangle equality along experienced paths (Eq. 2).
     python mhrl.py --env FetchPush-v4 --worker small
     python mhrl.py --help
 
-The file reads in the paper's order: settings, environment, MRN critic, worker, planner and
-decoder, replay buffer with HER and triplets, the losses (Eq. 2, 3, 4, 8), acting (Algorithms 2-3),
-training (Algorithm 1), then checkpoints, logging and the command line. tutorial.md derives every
-equation beside the lines below that implement it.
+The file has two parts. The method comes first, in the paper's order: settings, the environment's
+facts, the networks (MRN critic, worker, planner, decoder), the replay buffer with its normalisers,
+HER and triplets, the losses (Eqs. 2, 3, 4), the planner's objective (Eqs. 5-9), the agent with
+acting (Algorithms 2-3) and its update, and training (Algorithm 1). Below a labelled line comes
+what runs it: vector envs, precision, progress, checkpoints and logs, run files, processes and
+signals, presets, the command line and the benchmark. tutorial.md derives every equation beside
+the lines below that implement it.
 """
 from __future__ import annotations
 
@@ -24,10 +27,13 @@ import csv
 import ctypes
 import dataclasses
 import fcntl
+import functools
+import hashlib
 import math
 import multiprocessing
 import os
 import signal
+import subprocess
 import sys
 import time
 import warnings
@@ -38,9 +44,6 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-CHECKPOINT_FORMAT = "mhrl-checkpoint"
-CHECKPOINT_VERSION = 1
 
 
 # ==================================================================================================
@@ -134,39 +137,6 @@ class RunFailed(Exception):
     """The run cannot go on (a file cannot be written, an env process died): one line, exit code 1."""
 
 
-def check_settings(s: Settings) -> None:
-    for f in dataclasses.fields(s):  # settings from a checkpoint or from code, too, not just the command line
-        value, flag = getattr(s, f.name), "--" + f.name.replace("_", "-")
-        if f.metadata["choices"] and value not in f.metadata["choices"]:
-            raise UsageError(f"{flag} must be one of {', '.join(f.metadata['choices'])}, got {value!r}")
-        if isinstance(value, float) and not math.isfinite(value):  # nan passes every < and > test below
-            raise UsageError(f"{flag} must be a finite number, got {value}")
-    positive = ["epochs", "cycles", "episodes", "batch_size", "buffer_size", "hidden", "metric_dim",
-                "asym_heads", "small_hidden", "capable_hidden", "capable_layers", "hops"]
-    for name in positive:
-        if getattr(s, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(s, name)}")
-    for name in ["updates", "eval_episodes", "threads", "minutes"]:
-        if getattr(s, name) < 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(s, name)}")
-    if s.hops > 16:
-        raise UsageError(f"--hops {s.hops} is far beyond the paper's 1-4; use at most 16")
-    if s.reg is not None and not (s.reg >= 0 and math.isfinite(s.reg)):
-        raise UsageError(f"--reg (lambda) must be a finite number >= 0, got {s.reg}")
-    if not 0 < s.gamma < 1:
-        raise UsageError(f"--gamma must lie in (0, 1), got {s.gamma}")
-    for name in ["rho", "relabel_prob", "random_action_prob"]:
-        if not 0 <= getattr(s, name) <= 1:
-            raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(s, name)}")
-    for name in ["lr", "clip_obs", "clip_normalised", "std_floor"]:
-        if not getattr(s, name) > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be > 0, got {getattr(s, name)}")
-    if s.action_noise < 0 or s.action_penalty < 0:
-        raise UsageError("--action-noise and --action-penalty must be >= 0")
-    if s.agent == "flat" and s.reg:
-        raise UsageError("--reg > 0 needs --agent hier: the flat baseline has no regulariser")
-
-
 # ==================================================================================================
 # Environment: Gymnasium-Robotics goal-conditioned tasks, sparse {-1, 0} reward, fixed horizon.
 # ==================================================================================================
@@ -237,187 +207,6 @@ def probe_env(env_id: str):
                    horizon=env.spec.max_episode_steps, reward_shift=reward_shift, success_key=success_key,
                    has_quadrants=hasattr(env.unwrapped, "maze"), step_seconds=step_seconds)
     return env, info
-
-
-def resolve_vector_mode(info: EnvInfo, num_envs: int, mode: str) -> str:
-    """What --vector auto means for this env: processes only when a step outweighs a pipe round trip."""
-    if mode != "auto":
-        return mode
-    return "shards" if info.step_seconds > 3e-4 and num_envs > 1 and available_cores() > 1 else "sync"
-
-
-def make_eval_envs(info: EnvInfo, s: Settings, collection_envs):
-    """Cheap envs (PointMaze) evaluate all episodes side by side in this process, which amortises
-    acting over up to 100 envs; costly ones reuse the collection envs and their processes."""
-    if resolve_vector_mode(info, s.episodes, s.vector) == "sync" and s.eval_episodes > s.episodes:
-        return make_vector_env(info, min(s.eval_episodes, 100), "sync")
-    return collection_envs
-
-
-def make_vector_env(info: EnvInfo, num_envs: int, mode: str):
-    """num_envs copies side by side. Autoreset is off: every task has a fixed horizon, and we reset
-    (with seeds we draw) at the start of each batch of episodes. A MuJoCo arm or hand step costs
-    ~1 ms, worth spreading over the cores; a PointMaze step costs 0.1 ms, less than a pipe round trip."""
-    gym = import_gymnasium()
-    mode = resolve_vector_mode(info, num_envs, mode)
-    if mode == "shards":
-        return ShardedVectorEnv(info.env_id, num_envs, min(num_envs, available_cores()))
-    main_process = os.getpid()
-
-    def make_env():
-        if os.getpid() != main_process:  # in an AsyncVectorEnv worker (not the probe env it makes here)
-            quiet_child_process()
-        return gym.make(info.env_id)
-
-    if mode == "sync":
-        return gym.vector.SyncVectorEnv([make_env] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    with signals_deferred():
-        return gym.vector.AsyncVectorEnv([make_env] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED,
-                                         max_concurrency=available_cores())
-
-
-def _run_shard(pipe, main_ends: list, env_id: str, num_envs: int) -> None:
-    """A worker process of ShardedVectorEnv: a SyncVectorEnv of its share of the envs. It closes the
-    main process's ends of the pipes it inherited, so that its own pipe ends (EOFError) as soon as
-    the main process has gone, and it leaves quietly then."""
-    quiet_child_process()
-    for connection in main_ends:
-        connection.close()
-    gym = import_gymnasium()
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(num_envs)],
-                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    try:
-        while True:
-            command, data = pipe.recv()
-            if command == "close":
-                return
-            try:
-                reply = envs.reset(seed=data) if command == "reset" else envs.step(data)
-            except Exception as error:  # noqa: BLE001 - raised again in the main process
-                reply = error
-            pipe.send(reply)
-    except (EOFError, OSError):  # the main process has gone: nobody to answer
-        return
-    finally:
-        envs.close()
-
-
-class ShardedVectorEnv:
-    """The Gymnasium vector-env interface (reset, step, num_envs, close) over one process per core,
-    each stepping a SyncVectorEnv of num_envs / shards envs. Gymnasium's AsyncVectorEnv runs a
-    process per env; for 20 FetchPush envs with random actions on 2 cores we measured 662 steps/s
-    with it, 813 in one process and 1308 over two shards."""
-
-    def __init__(self, env_id: str, num_envs: int, shards: int):
-        context = multiprocessing.get_context("fork")
-        self.num_envs = num_envs
-        self.sizes = [len(part) for part in np.array_split(np.arange(num_envs), shards)]
-        self.pipes, self.processes = [], []
-        with signals_deferred():  # no Ctrl-C reaches a shard before it has set itself to ignore it
-            for size in self.sizes:
-                here, there = context.Pipe()
-                process = context.Process(target=_run_shard, args=(there, [here, *self.pipes], env_id, size),
-                                          daemon=True)
-                process.start()
-                there.close()
-                self.pipes.append(here)
-                self.processes.append(process)
-
-    def _gather(self, replies: list) -> list:
-        """Concatenate the shards' replies field by field (dicts key by key)."""
-        def join(parts):
-            if isinstance(parts[0], dict):
-                return {key: join([p[key] for p in parts]) for key in parts[0] if all(key in p for p in parts)}
-            return np.concatenate(parts)
-        return [join([reply[i] for reply in replies]) for i in range(len(replies[0]))]
-
-    def _call(self, command: str, per_shard: list) -> list:
-        for index, (pipe, data) in enumerate(zip(self.pipes, per_shard)):
-            try:
-                pipe.send((command, data))
-            except OSError:
-                self._shard_died(index)
-        replies = []
-        for index, pipe in enumerate(self.pipes):
-            try:
-                replies.append(pipe.recv())
-            except (EOFError, OSError):
-                self._shard_died(index)
-        for reply in replies:
-            if isinstance(reply, Exception):
-                raise reply
-        return self._gather(replies)
-
-    def _split(self, values) -> list:
-        starts = np.cumsum([0] + self.sizes)
-        return [values[a:b] for a, b in zip(starts[:-1], starts[1:])]
-
-    def reset(self, seed: list[int]):
-        return tuple(self._call("reset", self._split(list(seed))))
-
-    def step(self, actions: np.ndarray):
-        return tuple(self._call("step", self._split(actions)))
-
-    def _shard_died(self, index: int):
-        process = self.processes[index]
-        process.join(timeout=1)
-        code = process.exitcode
-        if code is None:
-            how = "closed its pipe"
-        elif code < 0:
-            how = f"was killed by {signal.Signals(-code).name if -code in signal.valid_signals() else -code}"
-        else:
-            how = f"exited with code {code}"
-        raise RunFailed(f"env process {process.pid} (shard {index + 1} of {len(self.processes)} of the vector env) "
-                        f"{how}")
-
-    def close(self) -> None:
-        """Stop the shards: each gets 'close', then (after an interrupt, with a reply still unread) finds
-        its pipe closed; one that is still there after 5 s is killed."""
-        for pipe in self.pipes:
-            with contextlib.suppress(OSError):
-                pipe.send(("close", None))
-            pipe.close()
-        for process in self.processes:
-            process.join(timeout=5)
-            if process.is_alive():
-                process.kill()
-                process.join()
-
-
-class Normaliser:
-    """Running mean/std of a vector (in float64), applied as clip((clip(x) - mean) / std)."""
-
-    def __init__(self, size: int, std_floor: float, clip_raw: float, clip_normalised: float):
-        self.sum, self.sumsq, self.count = np.zeros(size), np.zeros(size), 0
-        self.std_floor, self.clip_raw, self.clip_normalised = std_floor, clip_raw, clip_normalised
-        self.mean, self.std = torch.zeros(size), torch.ones(size)
-
-    def update(self, x: np.ndarray) -> None:
-        x = np.clip(x.reshape(-1, self.sum.size), -self.clip_raw, self.clip_raw).astype(np.float64)
-        self.sum += x.sum(0)
-        self.sumsq += (x ** 2).sum(0)
-        self.count += x.shape[0]
-        mean = self.sum / self.count
-        std = np.sqrt(np.maximum(self.std_floor ** 2, self.sumsq / self.count - mean ** 2))
-        self.mean, self.std = torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32)
-
-    def __call__(self, x) -> torch.Tensor:
-        x = torch.as_tensor(x, dtype=torch.float32).clamp(-self.clip_raw, self.clip_raw)
-        return ((x - self.mean) / self.std).clamp(-self.clip_normalised, self.clip_normalised)
-
-    def denormalise(self, x: torch.Tensor) -> torch.Tensor:
-        """The inverse of the normalisation inside the clips: x std + mean, e.g. a decoded subgoal in
-        the env's goal coordinates."""
-        return x * self.std + self.mean
-
-    def state_dict(self) -> dict:
-        return {"sum": torch.from_numpy(self.sum), "sumsq": torch.from_numpy(self.sumsq), "count": self.count}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.sum, self.sumsq, self.count = state["sum"].numpy().copy(), state["sumsq"].numpy().copy(), state["count"]
-        if self.count:
-            self.update(np.zeros((0, self.sum.size)))
 
 
 # ==================================================================================================
@@ -553,8 +342,44 @@ class Decoder(nn.Module):
 
 
 # ==================================================================================================
-# Replay buffer of whole episodes; HER 'future' relabelling; trajectory triplets for Eq. (2).
+# Replay: the normalisers of states and goals, a buffer of whole episodes, HER 'future'
+# relabelling, and trajectory triplets for Eq. (2).
 # ==================================================================================================
+class Normaliser:
+    """Running mean/std of a vector (in float64), applied as clip((clip(x) - mean) / std)."""
+
+    def __init__(self, size: int, std_floor: float, clip_raw: float, clip_normalised: float):
+        self.sum, self.sumsq, self.count = np.zeros(size), np.zeros(size), 0
+        self.std_floor, self.clip_raw, self.clip_normalised = std_floor, clip_raw, clip_normalised
+        self.mean, self.std = torch.zeros(size), torch.ones(size)
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.clip(x.reshape(-1, self.sum.size), -self.clip_raw, self.clip_raw).astype(np.float64)
+        self.sum += x.sum(0)
+        self.sumsq += (x ** 2).sum(0)
+        self.count += x.shape[0]
+        mean = self.sum / self.count
+        std = np.sqrt(np.maximum(self.std_floor ** 2, self.sumsq / self.count - mean ** 2))
+        self.mean, self.std = torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32)
+
+    def __call__(self, x) -> torch.Tensor:
+        x = torch.as_tensor(x, dtype=torch.float32).clamp(-self.clip_raw, self.clip_raw)
+        return ((x - self.mean) / self.std).clamp(-self.clip_normalised, self.clip_normalised)
+
+    def denormalise(self, x: torch.Tensor) -> torch.Tensor:
+        """The inverse of the normalisation inside the clips: x std + mean, e.g. a decoded subgoal in
+        the env's goal coordinates."""
+        return x * self.std + self.mean
+
+    def state_dict(self) -> dict:
+        return {"sum": torch.from_numpy(self.sum), "sumsq": torch.from_numpy(self.sumsq), "count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.sum, self.sumsq, self.count = state["sum"].numpy().copy(), state["sumsq"].numpy().copy(), state["count"]
+        if self.count:
+            self.update(np.zeros((0, self.sum.size)))
+
+
 class EpisodeBuffer:
     """A ring of whole episodes: state and achieved goal at t = 0..T, goal and action at t = 0..T-1."""
 
@@ -648,6 +473,10 @@ def decoder_loss(decoded_goal: torch.Tensor, goal: torch.Tensor) -> torch.Tensor
     return F.mse_loss(decoded_goal, goal)
 
 
+# ==================================================================================================
+# The planner's objective: iterative refinement (Eqs. 5-7), the N-hop sum (Eq. 8), and the
+# diagnostics that check its bound (Eq. 9) on the states an evaluation visited.
+# ==================================================================================================
 def refine_waypoints(critic: LatentCritic, worker: Worker, planner: Planner, decoder: Decoder,
                      state: torch.Tensor, goal: torch.Tensor, hops: int, quadrant: Optional[torch.Tensor] = None,
                      *, z_goal: Optional[torch.Tensor] = None, first_context: Optional[torch.Tensor] = None):
@@ -655,7 +484,10 @@ def refine_waypoints(critic: LatentCritic, worker: Worker, planner: Planner, dec
 
     z_w^(0) = e2(s, g); for i = 1..N: z1 = e1(s, pi_ll(s, g_w)), z_w^(i) = pi_hl(z1, z_w^(i-1)),
     g_w = D(z_w^(i)), where g_w before the first hop is the final goal itself.
-    Returns the waypoints [z_w^(0), ..., z_w^(N)] (each (B, d)) and the decoded subgoal D(z_w^(N)).
+    state (B, S) and goal (B, G) are normalised; quadrant (B,) routes the quadrant ensemble's rows
+    (None for one worker). z_goal = e2(s, g) and first_context = e1(s, pi_ll(s, g)) are optional:
+    an update passes the ones it has already computed, and the result is the same without them.
+    Returns the waypoints [z_w^(0), ..., z_w^(N)] (each (B, d)) and the decoded subgoal D(z_w^(N)) (B, G).
     """
     z_w = critic.encode_goal(state, goal) if z_goal is None else z_goal
     waypoints, waypoint_goal = [z_w], goal
@@ -677,7 +509,8 @@ def planner_objective(critic: LatentCritic, worker: Worker, planner: Planner, de
     """Eq. (8): J = Q(z1, z_w^(N)) + sum_i Q(z_w^(i), z_w^(i-1)), (B,); Eq. (1) when hops = 1.
 
     z1 in the first term is the context re-estimated with the worker aimed at the last waypoint.
-    By Eq. (9) applied N times, J <= Q(z1, z_w^(0)) for that same z1.
+    By Eq. (9) applied N times, J <= Q(z1, z_w^(0)) for that same z1. Arguments as refine_waypoints's,
+    and goal_heads = critic.heads(z_goal), optional too.
     """
     waypoints, subgoal = refine_waypoints(critic, worker, planner, decoder, state, goal, hops, quadrant,
                                           z_goal=z_goal, first_context=first_context)
@@ -688,6 +521,36 @@ def planner_objective(critic: LatentCritic, worker: Worker, planner: Planner, de
     return objective - critic.distance_between_heads(critic.heads(z1), heads[-1])
 
 
+@torch.no_grad()
+def planner_diagnostics(agent: Agent, episodes: list[dict], max_states: int = 5000) -> dict:
+    """On up to max_states states of the given episodes (evenly spaced), with the goal each was
+    acted towards:
+      bound_gap           mean of Q(z1^(N), z_g) - J: Eq. (9) applied N times says it is >= 0 for an
+                          MRN critic, and 0 when the waypoints lie on a geodesic;
+      subgoal_to_goal     mean distance of the decoded subgoal D(z_w^(N)), as the worker gets it,
+      subgoal_to_achieved from the goal and from the achieved goal of that state, in the env's units."""
+    s, critic = agent.s, agent.critic
+    raw_state = np.concatenate([e["state"][:, :-1].reshape(-1, e["state"].shape[-1]) for e in episodes])
+    raw_goal = np.concatenate([e["goal"].reshape(-1, e["goal"].shape[-1]) for e in episodes])
+    achieved = np.concatenate([e["achieved_goal"][:, :-1].reshape(-1, e["goal"].shape[-1]) for e in episodes])
+    pick = np.linspace(0, len(raw_state) - 1, min(max_states, len(raw_state))).astype(np.int64)
+    raw_state, raw_goal, achieved = raw_state[pick], raw_goal[pick], achieved[pick]
+    state, goal, quadrant = agent.state_norm(raw_state), agent.goal_norm(raw_goal), agent.quadrant(raw_state)
+    networks = (critic, agent.worker, agent.planner, agent.decoder)
+    objective = planner_objective(*networks, state, goal, s.hops, quadrant)
+    _, subgoal = refine_waypoints(*networks, state, goal, s.hops, quadrant)  # as Agent.act gives it the worker
+    z1 = critic.encode_state_action(state, agent.worker(state, subgoal, quadrant))  # J's z1^(N)
+    direct_q = -critic.latent_distance(z1, critic.encode_goal(state, goal))
+    raw_subgoal = agent.goal_norm.denormalise(subgoal).numpy()
+    return {"bound_gap": float((direct_q - objective).mean()),
+            "subgoal_to_goal": float(np.linalg.norm(raw_subgoal - raw_goal, axis=-1).mean()),
+            "subgoal_to_achieved": float(np.linalg.norm(raw_subgoal - achieved, axis=-1).mean())}
+
+
+# ==================================================================================================
+# The agent: networks, target nets, optimisers and normalisers; acting (Algorithms 2-3); one
+# update (Algorithm 1 lines 7-19) as four optimisation steps.
+# ==================================================================================================
 @contextlib.contextmanager
 def frozen(*modules: nn.Module):
     """Temporarily stop gradients into the modules' parameters (Algorithm 1, lines 11-16). Graphs
@@ -703,10 +566,11 @@ def frozen(*modules: nn.Module):
             p.requires_grad_(flag)
 
 
-# ==================================================================================================
-# The agent: networks, targets, optimisers, normalisers; acting (Algorithms 2-3); one update.
-# ==================================================================================================
 class Agent:
+    """The hierarchical agent (agent='hier') or the flat baseline (agent='flat', which acts and trains
+    without planner and decoder): the MRN critic, worker, planner and decoder with one Adam each, the
+    target nets of critic and worker, and the normalisers of states and goals."""
+
     def __init__(self, s: Settings, info: EnvInfo):
         self.s, self.info = s, info
         S, G, A, H = info.state_dim, info.goal_dim, info.action_dim, s.hidden
@@ -762,18 +626,37 @@ class Agent:
         self.state_norm.update(sample["state"])
         self.goal_norm.update(sample["goal"])
 
-    # --- One update, Algorithm 1 lines 7-16, in the authors' order: critic, decoder, planner, worker --
+    # --- One update, Algorithm 1 lines 7-16: four steps in the authors' order -------------------------
     def update(self, batch: dict, triplets: Optional[dict]) -> dict:
-        s, gamma = self.s, self.s.gamma
-        critic, worker = self.critic, self.worker
+        """One update of every network on a HER minibatch (and regulariser triplets when lambda > 0):
+        critic, decoder, planner, worker, each step seeing the ones before it. Returns the losses."""
         state, next_state = self.state_norm(batch["state"]), self.state_norm(batch["next_state"])
         goal, action = self.goal_norm(batch["goal"]), torch.from_numpy(batch["action"])
         reward = torch.from_numpy(batch["reward"])
         quadrant, next_quadrant = self.quadrant(batch["state"]), self.quadrant(batch["next_state"])
-        B = state.shape[0]
 
-        # Line 9: critic, Eq. (2). One forward for the TD batch and the two online triplet terms,
-        # one target forward for the TD bootstrap and the target triplet term.
+        losses = self.critic_step(state, action, reward, next_state, next_quadrant, goal, triplets)  # line 9
+        # e2(s, g) of the updated critic feeds the decoder, the worker's Q and the planner's z_w^(0).
+        with torch.no_grad():
+            z_goal = self.critic.encode_goal(state, goal)
+            goal_heads = self.critic.heads(z_goal)
+        if self.hierarchical:
+            losses |= self.decoder_step(z_goal, goal)  # lines 14-16
+        with frozen(self.critic):
+            # Line 10's forward pass, on HER goals only, never planner subgoals. Its latent
+            # z1 = e1(s, pi_ll(s, g)) is also the planner's first context, without gradient (App. A.2).
+            policy_action = self.worker(state, goal, quadrant)
+            z1 = self.critic.encode_state_action(state, policy_action)
+            if self.hierarchical:
+                losses |= self.planner_step(state, goal, quadrant, z_goal, goal_heads, z1.detach())  # lines 11-13
+            # After the planner step, which used the worker as it was before this update.
+            losses |= self.worker_step(policy_action, z1, goal_heads)  # line 10
+        return losses
+
+    def critic_step(self, state, action, reward, next_state, next_quadrant, goal, triplets: Optional[dict]) -> dict:
+        """Algorithm 1 line 9: one step on Eq. (2), L_TD + lambda L_Delta. One forward for the TD batch
+        and the two online triplet terms, one target forward for the TD bootstrap and the target term."""
+        s, gamma, B = self.s, self.s.gamma, state.shape[0]
         with torch.no_grad():
             next_action = self.worker_target(next_state, goal, next_quadrant)
             if triplets is not None:
@@ -790,49 +673,43 @@ class Agent:
                 next_q = self.critic_target(next_state, next_action, goal)
             y = td_target(reward, next_q, gamma)
         if triplets is not None:
-            q_all = critic(torch.cat([state, state_i, state_j]), torch.cat([action, action_i, action_j]),
-                           torch.cat([goal, goal_j, goal_k]))
-            q, q_ij, q_jk = q_all[:B], q_all[B:2 * B], q_all[2 * B:]
+            q_all = self.critic(torch.cat([state, state_i, state_j]), torch.cat([action, action_i, action_j]),
+                                torch.cat([goal, goal_j, goal_k]))
+            q, q_ij, q_jk = q_all[:B], q_all[B:2 * B], q_all[2 * B:]  # (B,) each
             l_delta = trajectory_regulariser(q_ij, q_jk, q_ik, torch.from_numpy(triplets["span"]))
         else:
-            q = critic(state, action, goal)
+            q = self.critic(state, action, goal)
             l_delta = torch.zeros(())
         l_critic = critic_loss(q, y, l_delta, s.lam)
         self._step("critic", l_critic)
+        return {"critic_loss": l_critic.detach(), "td_loss": (l_critic - s.lam * l_delta).detach(),
+                "reg_loss": l_delta.detach()}
 
-        # e2(s, g) of the updated critic feeds the decoder, the worker's Q and the planner's z_w^(0).
-        with torch.no_grad():
-            z_goal = critic.encode_goal(state, goal)
-            goal_heads = critic.heads(z_goal)
+    def decoder_step(self, z_goal: torch.Tensor, goal: torch.Tensor) -> dict:
+        """Algorithm 1 lines 14-16: one step on Eq. (4). e2 is frozen because z_goal comes without gradient."""
+        l_decoder = decoder_loss(self.decoder(z_goal), goal)
+        self._step("decoder", l_decoder)
+        return {"decoder_loss": l_decoder.detach()}
 
-        losses = {"critic_loss": l_critic.detach(), "td_loss": (l_critic - s.lam * l_delta).detach(),
-                  "reg_loss": l_delta.detach()}
-        if self.hierarchical:
-            # Lines 14-16: decoder, Eq. (4); e2 is frozen because z_goal was computed without gradient.
-            l_decoder = decoder_loss(self.decoder(z_goal), goal)
-            self._step("decoder", l_decoder)
-            losses["decoder_loss"] = l_decoder.detach()
+    def planner_step(self, state, goal, quadrant, z_goal, goal_heads, first_context) -> dict:
+        """Algorithm 1 lines 11-13: one ascent step on Eq. (8), with critic, worker and decoder frozen:
+        the planner is moved through them, never they by it (the decoupling)."""
+        with frozen(self.critic, self.worker, self.decoder):
+            objective = planner_objective(self.critic, self.worker, self.planner, self.decoder, state, goal,
+                                          self.s.hops, quadrant, z_goal=z_goal, first_context=first_context,
+                                          goal_heads=goal_heads)
+        l_planner = -objective.mean()
+        self._step("planner", l_planner)
+        return {"planner_loss": l_planner.detach()}
 
-        with frozen(critic):
-            # Line 10's forward pass: Eq. (3) with HER goals only, never planner subgoals.
-            policy_action = worker(state, goal, quadrant)
-            z1 = critic.encode_state_action(state, policy_action)
-            q_policy = -critic.distance_between_heads(critic.heads(z1), goal_heads)
-            l_worker = worker_loss(q_policy, policy_action, s.action_penalty)
-            if self.hierarchical:
-                # Lines 11-13: planner, Eq. (8), with critic, worker and decoder frozen for this step.
-                # z1 = e1(s, pi_ll(s, g)) is the first context, without gradient (App. A.2).
-                with frozen(worker, self.decoder):
-                    objective = planner_objective(critic, worker, self.planner, self.decoder, state, goal,
-                                                  s.hops, quadrant, z_goal=z_goal, first_context=z1.detach(),
-                                                  goal_heads=goal_heads)
-                l_planner = -objective.mean()
-                self._step("planner", l_planner)
-                losses["planner_loss"] = l_planner.detach()
-        self._step("worker", l_worker)  # after the planner step, which used the worker before its update
-        losses["worker_loss"] = l_worker.detach()
-        losses["action_penalty"] = (l_worker + q_policy.mean()).detach()  # the part of l_worker that is not -Q
-        return losses
+    def worker_step(self, policy_action: torch.Tensor, z1: torch.Tensor, goal_heads) -> dict:
+        """Algorithm 1 line 10: one step on Eq. (3), -Q(s, pi_ll(s, g), g) plus the authors' action
+        penalty, given the worker's action and its z1 from a forward pass through the frozen critic."""
+        q_policy = -self.critic.distance_between_heads(self.critic.heads(z1), goal_heads)  # (B,)
+        l_worker = worker_loss(q_policy, policy_action, self.s.action_penalty)
+        self._step("worker", l_worker)
+        return {"worker_loss": l_worker.detach(),
+                "action_penalty": (l_worker + q_policy.mean()).detach()}  # the part of l_worker that is not -Q
 
     def _step(self, name: str, loss: torch.Tensor) -> None:
         optimiser = self.optimisers[name]
@@ -868,7 +745,7 @@ class Agent:
 
 
 # ==================================================================================================
-# Collection, evaluation and training (Algorithm 1).
+# Training (Algorithm 1): collection, evaluation, and the loop of epochs and cycles.
 # ==================================================================================================
 def run_episodes(agent: Agent, envs, info: EnvInfo, rng: np.random.Generator, explore: bool) -> tuple[dict, np.ndarray]:
     """One episode in each env of the vector env, side by side. Returns the episodes (arrays with a
@@ -904,18 +781,18 @@ def evaluate(agent: Agent, envs, info: EnvInfo, n_episodes: int, rng: np.random.
 
 
 @contextlib.contextmanager
-def torch_threads(n: int):
-    previous = torch.get_num_threads()
-    torch.set_num_threads(n)
+def acting_flat(agent: Agent):
+    """Let a hierarchical agent act as the flat baseline does, a = pi_ll(s, g), for a while."""
+    hierarchical, agent.hierarchical = agent.hierarchical, False
     try:
         yield
     finally:
-        torch.set_num_threads(previous)
+        agent.hierarchical = hierarchical
 
 
 class Trainer:
-    """Algorithm 1 plus the plumbing a long run needs: the replay buffer, the random-number
-    generator, the epoch counter and the accumulated timings, all saved in every checkpoint."""
+    """Algorithm 1 and what a run of it holds: the agent, the replay buffer, the random-number
+    generator, the counters and the log rows, all saved in every checkpoint."""
 
     def __init__(self, s: Settings):
         self.s = s = dataclasses.replace(s, precision=resolve_precision(s.precision))
@@ -927,82 +804,80 @@ class Trainer:
         torch.manual_seed(s.seed)
         self.rng = np.random.default_rng(s.seed)
         self.agent = Agent(s, self.info)
-        use_matmul_precision(self.agent, s.precision)
+        use_matmul_precision(self.agent, s.precision)  # fp32: no change; bf16: hidden products only
         self.buffer = EpisodeBuffer(s.buffer_size, self.info.horizon, self.info.state_dim,
                                     self.info.goal_dim, self.info.action_dim)
         compute_reward, shift = self.env.unwrapped.compute_reward, self.info.reward_shift
         self.reward_fn = lambda achieved, goal: np.asarray(compute_reward(achieved, goal, None), np.float64) + shift
         self.epoch, self.env_steps, self.updates, self.wall_seconds = 0, 0, 0, 0.0
         self.log_rows: list[dict] = []  # one per finished epoch, also kept in the checkpoint
+        self.provenance = code_provenance()  # which code made this run's rows and checkpoints
         self.envs = self.eval_envs = None
 
     def train(self, log_path: str = "", save_path: str = "") -> list[dict]:
-        s, info = self.s, self.info
+        """Algorithm 1 from the current epoch to s.epochs (or to --minutes): per epoch, cycles of
+        collecting then updating, then an evaluation, a log row and a checkpoint. Returns the rows."""
         self.open_envs()
-        progress = Progress(self)  # a status line within the epoch (tqdm on a terminal)
-        while self.epoch < s.epochs:  # Algorithm 1 line 4
-            start = time.perf_counter()
-            collect_seconds = update_seconds = 0.0
-            sums: dict[str, torch.Tensor] = {}
-            for cycle in range(s.cycles):
-                # Line 5: collect with the current policies (with exploration noise) and store.
-                tick = time.perf_counter()
-                with torch_threads(1):  # acting is tiny matmuls; leave the other cores to the envs
-                    episodes, _ = run_episodes(self.agent, self.envs, info, self.rng, explore=True)
-                self.buffer.store(episodes)
-                self.agent.update_normalisers(episodes, self.rng, self.reward_fn)
-                self.env_steps += s.episodes * info.horizon
-                collect_seconds += time.perf_counter() - tick
-                # Lines 6-16: updates on HER minibatches (lines 7-8) and regulariser triplets.
-                tick = time.perf_counter()
-                for _ in range(s.updates):
-                    batch = sample_her_transitions(self.buffer.data, self.buffer.size, s.batch_size, self.rng,
-                                                   s.relabel_prob, self.reward_fn)
-                    triplets = (sample_triplets(self.buffer.data, self.buffer.size, s.batch_size, self.rng)
-                                if s.lam > 0 else None)
-                    losses = self.agent.update(batch, triplets)
-                    for key, value in losses.items():
-                        sums[key] = sums.get(key, 0.0) + value
-                    self.updates += 1
-                self.agent.update_targets()  # lines 17-19, once per cycle as the authors do
-                update_seconds += time.perf_counter() - tick
-                progress.cycle_done(cycle + 1, losses if s.updates else {})
-                bad = [k for k, v in sums.items() if not torch.isfinite(torch.as_tensor(v))]
-                if bad:
-                    raise TrainingDiverged(f"{bad[0]} became {float(sums[bad[0]])} in epoch {self.epoch + 1}, "
-                                           f"cycle {cycle + 1}")
-            tick = time.perf_counter()
-            with torch_threads(1):
+        progress = Progress(self)  # the status line within an epoch, and the --minutes clock
+        while self.epoch < self.s.epochs:  # line 4
+            seconds, loss_sums = Stopwatch(), {}
+            for cycle in range(self.s.cycles):
+                with seconds("collect"):
+                    self.collect_cycle()  # line 5
+                with seconds("update"):
+                    losses = self.update_cycle(loss_sums)  # lines 6-19
+                progress.cycle_done(cycle + 1, losses)
+                raise_if_diverged(loss_sums, self.epoch + 1, cycle + 1)
+            with seconds("eval"), torch_threads(1):
                 evaluation = self.evaluate_epoch()
-            success = evaluation["success_rate"]
-            eval_seconds = time.perf_counter() - tick
-            self.epoch += 1
-            epoch_seconds = time.perf_counter() - start
-            self.wall_seconds += epoch_seconds
-            n_updates = max(1, s.cycles * s.updates)
-            row = {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
-                   "success_rate": success,
-                   **{k: float(sums.get(k, float("nan"))) / n_updates
-                      for k in ["critic_loss", "td_loss", "reg_loss", "worker_loss", "action_penalty",
-                                "planner_loss", "decoder_loss"]},
-                   "collect_seconds": collect_seconds, "update_seconds": update_seconds,
-                   "eval_seconds": eval_seconds, "epoch_seconds": epoch_seconds, "wall_seconds": self.wall_seconds,
-                   **{k: v for k, v in evaluation.items() if k != "success_rate"},
-                   "precision": s.precision, "preset": s.preset}
-            self.log_rows.append(row)
-            progress.write(f"epoch {self.epoch:3d}/{s.epochs} | env steps {self.env_steps:9d} | success {success:.3f} | "
-                           f"critic {row['critic_loss']:.4f} | {epoch_seconds:6.1f} s (collect {collect_seconds:.1f}, "
-                           f"update {update_seconds:.1f}, eval {eval_seconds:.1f})")
-            if save_path:
-                save_checkpoint(self, save_path)
-            if log_path:  # after the checkpoint, which holds every row: a resume rewrites the log from it.
-                # The whole log, by rename: never half written, and a column added since an old checkpoint
-                # (a resume with a newer mhrl.py) gets its own header entry instead of misaligning the rows.
-                write_csv(log_path, self.log_rows)
+            seconds.stop()
+            self.epoch, self.wall_seconds = self.epoch + 1, self.wall_seconds + seconds.total()
+            self.log_rows.append(self.log_row(loss_sums, evaluation, seconds))
+            progress.epoch_done(self.log_rows[-1])
+            write_epoch_files(self, log_path, save_path)  # the checkpoint, then the log
             if progress.out_of_time():
                 break
         progress.close()
         return self.log_rows
+
+    def collect_cycle(self) -> None:
+        """Line 5: one episode in each env with the current policies and exploration noise, stored;
+        the normalisers take their statistics from it."""
+        with torch_threads(1):  # acting is tiny matmuls; leave the other cores to the envs
+            episodes, _ = run_episodes(self.agent, self.envs, self.info, self.rng, explore=True)
+        self.buffer.store(episodes)
+        self.agent.update_normalisers(episodes, self.rng, self.reward_fn)
+        self.env_steps += self.s.episodes * self.info.horizon
+
+    def update_cycle(self, loss_sums: dict) -> dict:
+        """Lines 6-19: s.updates updates, each on a HER minibatch (lines 7-8) and, when lambda > 0,
+        regulariser triplets; then the target nets' Polyak step (lines 17-19), once per cycle as the
+        authors do. Adds every update's losses to loss_sums; returns the last update's."""
+        s, losses = self.s, {}
+        for _ in range(s.updates):
+            batch = sample_her_transitions(self.buffer.data, self.buffer.size, s.batch_size, self.rng,
+                                           s.relabel_prob, self.reward_fn)
+            triplets = (sample_triplets(self.buffer.data, self.buffer.size, s.batch_size, self.rng)
+                        if s.lam > 0 else None)
+            losses = self.agent.update(batch, triplets)
+            for key, value in losses.items():
+                loss_sums[key] = loss_sums.get(key, 0.0) + value
+            self.updates += 1
+        self.agent.update_targets()
+        return losses
+
+    def log_row(self, loss_sums: dict, evaluation: dict, seconds: "Stopwatch") -> dict:
+        """The epoch's row of the log: counters, success, mean losses, timings, diagnostics."""
+        s, n_updates = self.s, max(1, self.s.cycles * self.s.updates)
+        return {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
+                "success_rate": evaluation["success_rate"],
+                **{k: float(loss_sums.get(k, float("nan"))) / n_updates
+                   for k in ["critic_loss", "td_loss", "reg_loss", "worker_loss", "action_penalty",
+                             "planner_loss", "decoder_loss"]},
+                **{f"{part}_seconds": seconds.parts.get(part, 0.0) for part in ["collect", "update", "eval"]},
+                "epoch_seconds": seconds.total(), "wall_seconds": self.wall_seconds,
+                **{k: v for k, v in evaluation.items() if k != "success_rate"},
+                "precision": s.precision, "preset": s.preset, **self.provenance}
 
     def evaluate_epoch(self) -> dict:
         """The epoch's success rate and, for the hierarchical agent, what its planner contributes:
@@ -1033,7 +908,7 @@ class Trainer:
 
     # --- Resumable state ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+        return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "provenance": self.provenance,
                 "settings": dataclasses.asdict(self.s), "env_info": dataclasses.asdict(self.info),
                 "agent": self.agent.state_dict(),
                 "training": {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
@@ -1050,6 +925,178 @@ class Trainer:
         self.buffer.load_state_dict(training["buffer"])
         self.rng.bit_generator.state = training["numpy_rng"]
         torch.set_rng_state(training["torch_rng"])
+
+
+# ##################################################################################################
+# Everything below runs the method; read above to learn it.
+# ##################################################################################################
+
+
+# ==================================================================================================
+# Cores, threads and vector envs: side by side in this process, or one process per core (shards).
+# ==================================================================================================
+def available_cores() -> int:
+    return max(1, len(os.sched_getaffinity(0)))
+
+
+def update_threads(s: Settings) -> int:
+    return s.threads if s.threads > 0 else available_cores()
+
+
+def resolve_vector_mode(info: EnvInfo, num_envs: int, mode: str) -> str:
+    """What --vector auto means for this env: processes only when a step outweighs a pipe round trip."""
+    if mode != "auto":
+        return mode
+    return "shards" if info.step_seconds > 3e-4 and num_envs > 1 and available_cores() > 1 else "sync"
+
+
+def make_vector_env(info: EnvInfo, num_envs: int, mode: str):
+    """num_envs copies side by side. Autoreset is off: every task has a fixed horizon, and we reset
+    (with seeds we draw) at the start of each batch of episodes. A MuJoCo arm or hand step costs
+    ~1 ms, worth spreading over the cores; a PointMaze step costs 0.1 ms, less than a pipe round trip."""
+    gym = import_gymnasium()
+    mode = resolve_vector_mode(info, num_envs, mode)
+    if mode == "shards":
+        return ShardedVectorEnv(info.env_id, num_envs, min(num_envs, available_cores()))
+    main_process = os.getpid()
+
+    def make_env():
+        if os.getpid() != main_process:  # in an AsyncVectorEnv worker (not the probe env it makes here)
+            quiet_child_process()
+        return gym.make(info.env_id)
+
+    if mode == "sync":
+        return gym.vector.SyncVectorEnv([make_env] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    with signals_deferred():
+        return gym.vector.AsyncVectorEnv([make_env] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+                                         max_concurrency=available_cores())
+
+
+def make_eval_envs(info: EnvInfo, s: Settings, collection_envs):
+    """Cheap envs (PointMaze) evaluate all episodes side by side in this process, which amortises
+    acting over up to 100 envs; costly ones reuse the collection envs and their processes."""
+    if resolve_vector_mode(info, s.episodes, s.vector) == "sync" and s.eval_episodes > s.episodes:
+        return make_vector_env(info, min(s.eval_episodes, 100), "sync")
+    return collection_envs
+
+
+def _run_shard(pipe, main_ends: list, env_id: str, num_envs: int) -> None:
+    """A worker process of ShardedVectorEnv: a SyncVectorEnv of its share of the envs. It closes the
+    main process's ends of the pipes it inherited, so that its own pipe ends (EOFError) as soon as
+    the main process has gone, and it leaves quietly then."""
+    quiet_child_process()
+    for connection in main_ends:
+        connection.close()
+    gym = import_gymnasium()
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(num_envs)],
+                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    try:
+        while True:
+            command, data = pipe.recv()
+            if command == "close":
+                return
+            try:
+                reply = envs.reset(seed=data) if command == "reset" else envs.step(data)
+            except Exception as error:  # noqa: BLE001 - raised again in the main process
+                reply = error
+            pipe.send(reply)
+    except (EOFError, OSError):  # the main process has gone: nobody to answer
+        return
+    finally:
+        envs.close()
+
+
+class ShardedVectorEnv:
+    """The Gymnasium vector-env interface (reset, step, num_envs, close) over one process per core,
+    each stepping a SyncVectorEnv of num_envs / shards envs. Gymnasium's AsyncVectorEnv runs a
+    process per env; for 20 FetchPush envs with random actions on 2 cores we measured 662 steps/s
+    with it, 813 in one process and 1308 over two shards."""
+
+    def __init__(self, env_id: str, num_envs: int, shards: int):
+        context = multiprocessing.get_context("fork")
+        self.num_envs = num_envs
+        self.sizes = [len(part) for part in np.array_split(np.arange(num_envs), shards)]
+        self.pipes, self.processes = [], []
+        with signals_deferred():  # no Ctrl-C reaches a shard before it has set itself to ignore it
+            for size in self.sizes:
+                here, there = context.Pipe()
+                process = context.Process(target=_run_shard, args=(there, [here, *self.pipes], env_id, size),
+                                          daemon=True)
+                process.start()
+                there.close()
+                self.pipes.append(here)
+                self.processes.append(process)
+
+    def _gather(self, replies: list) -> list:
+        """Concatenate the shards' replies field by field (dicts key by key)."""
+        def join(parts):
+            if isinstance(parts[0], dict):
+                return {key: join([p[key] for p in parts]) for key in parts[0] if all(key in p for p in parts)}
+            return np.concatenate(parts)
+        return [join([reply[i] for reply in replies]) for i in range(len(replies[0]))]
+
+    def _call(self, command: str, per_shard: list) -> list:
+        for index, (pipe, data) in enumerate(zip(self.pipes, per_shard)):
+            try:
+                pipe.send((command, data))
+            except OSError:
+                self._shard_died(index)
+        replies = []
+        for index, pipe in enumerate(self.pipes):
+            try:
+                replies.append(pipe.recv())
+            except (EOFError, OSError):
+                self._shard_died(index)
+        for reply in replies:
+            if isinstance(reply, Exception):
+                raise reply
+        return self._gather(replies)
+
+    def _split(self, values) -> list:
+        starts = np.cumsum([0] + self.sizes)
+        return [values[a:b] for a, b in zip(starts[:-1], starts[1:])]
+
+    def reset(self, seed: list[int]):
+        return tuple(self._call("reset", self._split(list(seed))))
+
+    def step(self, actions: np.ndarray):
+        return tuple(self._call("step", self._split(actions)))
+
+    def _shard_died(self, index: int):
+        process = self.processes[index]
+        process.join(timeout=1)
+        code = process.exitcode
+        if code is None:
+            how = "closed its pipe"
+        elif code < 0:
+            how = f"was killed by {signal.Signals(-code).name if -code in signal.valid_signals() else -code}"
+        else:
+            how = f"exited with code {code}"
+        raise RunFailed(f"env process {process.pid} (shard {index + 1} of {len(self.processes)} of the vector env) "
+                        f"{how}")
+
+    def close(self) -> None:
+        """Stop the shards: each gets 'close', then (after an interrupt, with a reply still unread) finds
+        its pipe closed; one that is still there after 5 s is killed."""
+        for pipe in self.pipes:
+            with contextlib.suppress(OSError):
+                pipe.send(("close", None))
+            pipe.close()
+        for process in self.processes:
+            process.join(timeout=5)
+            if process.is_alive():
+                process.kill()
+                process.join()
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 # ==================================================================================================
@@ -1115,42 +1162,34 @@ def resolve_precision(precision: str) -> str:
 
 
 # ==================================================================================================
-# Diagnostics of the planner, and progress within an epoch.
+# Progress within an epoch, the epoch's clocks, and the --minutes limit.
 # ==================================================================================================
-@contextlib.contextmanager
-def acting_flat(agent: Agent):
-    """Let a hierarchical agent act as the flat baseline does, a = pi_ll(s, g), for a while."""
-    hierarchical, agent.hierarchical = agent.hierarchical, False
-    try:
-        yield
-    finally:
-        agent.hierarchical = hierarchical
+class Stopwatch:
+    """The seconds of one epoch, whole (total, from creation to stop) and by part: `with
+    seconds("collect"): ...` adds the time inside the block to seconds.parts["collect"]."""
+
+    def __init__(self):
+        self.started, self.stopped, self.parts = time.perf_counter(), None, {}
+
+    @contextlib.contextmanager
+    def __call__(self, part: str):
+        tick = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.parts[part] = self.parts.get(part, 0.0) + time.perf_counter() - tick
+
+    def stop(self) -> None:
+        self.stopped = time.perf_counter()
+
+    def total(self) -> float:
+        return (self.stopped or time.perf_counter()) - self.started
 
 
-@torch.no_grad()
-def planner_diagnostics(agent: Agent, episodes: list[dict], max_states: int = 5000) -> dict:
-    """On up to max_states states of the given episodes (evenly spaced), with the goal each was
-    acted towards:
-      bound_gap           mean of Q(z1^(N), z_g) - J: Eq. (9) applied N times says it is >= 0 for an
-                          MRN critic, and 0 when the waypoints lie on a geodesic;
-      subgoal_to_goal     mean distance of the decoded subgoal D(z_w^(N)), as the worker gets it,
-      subgoal_to_achieved from the goal and from the achieved goal of that state, in the env's units."""
-    s, critic = agent.s, agent.critic
-    raw_state = np.concatenate([e["state"][:, :-1].reshape(-1, e["state"].shape[-1]) for e in episodes])
-    raw_goal = np.concatenate([e["goal"].reshape(-1, e["goal"].shape[-1]) for e in episodes])
-    achieved = np.concatenate([e["achieved_goal"][:, :-1].reshape(-1, e["goal"].shape[-1]) for e in episodes])
-    pick = np.linspace(0, len(raw_state) - 1, min(max_states, len(raw_state))).astype(np.int64)
-    raw_state, raw_goal, achieved = raw_state[pick], raw_goal[pick], achieved[pick]
-    state, goal, quadrant = agent.state_norm(raw_state), agent.goal_norm(raw_goal), agent.quadrant(raw_state)
-    networks = (critic, agent.worker, agent.planner, agent.decoder)
-    objective = planner_objective(*networks, state, goal, s.hops, quadrant)
-    _, subgoal = refine_waypoints(*networks, state, goal, s.hops, quadrant)  # as Agent.act gives it the worker
-    z1 = critic.encode_state_action(state, agent.worker(state, subgoal, quadrant))  # J's z1^(N)
-    direct_q = -critic.latent_distance(z1, critic.encode_goal(state, goal))
-    raw_subgoal = agent.goal_norm.denormalise(subgoal).numpy()
-    return {"bound_gap": float((direct_q - objective).mean()),
-            "subgoal_to_goal": float(np.linalg.norm(raw_subgoal - raw_goal, axis=-1).mean()),
-            "subgoal_to_achieved": float(np.linalg.norm(raw_subgoal - achieved, axis=-1).mean())}
+def raise_if_diverged(loss_sums: dict, epoch: int, cycle: int) -> None:
+    bad = [k for k, v in loss_sums.items() if not torch.isfinite(torch.as_tensor(v))]
+    if bad:
+        raise TrainingDiverged(f"{bad[0]} became {float(loss_sums[bad[0]])} in epoch {epoch}, cycle {cycle}")
 
 
 def format_duration(seconds: float) -> str:
@@ -1209,11 +1248,14 @@ class Progress:
             self.last_plain_line = now
             print(f"  epoch {trainer.epoch + 1}/{s.epochs} cycle {cycle}/{s.cycles} | {status}", flush=True)
 
-    def write(self, line: str) -> None:
-        """A line of the log that stays on screen, above the bar."""
+    def epoch_done(self, row: dict) -> None:
+        """The epoch's line, which stays on screen above the bar."""
         if self.bar is not None:
             self.bar.clear()
-        print(line, flush=True)
+        print(f"epoch {row['epoch']:3d}/{self.s.epochs} | env steps {row['env_steps']:9d} | success "
+              f"{row['success_rate']:.3f} | critic {row['critic_loss']:.4f} | {row['epoch_seconds']:6.1f} s (collect "
+              f"{row['collect_seconds']:.1f}, update {row['update_seconds']:.1f}, eval {row['eval_seconds']:.1f})",
+              flush=True)
 
     def trained_seconds(self) -> float:
         return self.trainer.wall_seconds - self.wall_seconds_at_start
@@ -1243,12 +1285,54 @@ class Progress:
 
 
 # ==================================================================================================
-# Plumbing: checkpoints, CSV log, command line.
+# Checkpoints and the CSV log.
 # ==================================================================================================
+CHECKPOINT_FORMAT = "mhrl-checkpoint"
+
+
+CHECKPOINT_VERSION = 1
+
+
 def describe(error: BaseException) -> str:
     """An exception as one short line."""
     text = str(error).strip().splitlines()
     return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
+
+
+def write_epoch_files(trainer: "Trainer", log_path: str, save_path: str) -> None:
+    """After each epoch: the checkpoint, then the log. In that order because the checkpoint holds every
+    row, so a resume rewrites the log from it. The whole log, by rename: never half written, and a
+    column added since an old checkpoint (a resume with a newer mhrl.py) gets its own header entry
+    instead of misaligning the rows."""
+    if save_path:
+        save_checkpoint(trainer, save_path)
+    if log_path:
+        write_csv(log_path, trainer.log_rows)
+
+
+@functools.lru_cache(maxsize=None)
+def code_provenance(path: str = __file__) -> dict:
+    """Which code makes a run, for every log row and checkpoint: the sha256 (first 12 hex digits) of
+    the mhrl.py that runs; the git commit when that file is committed there and unchanged since ('',
+    e.g. for an edited file or a snapshot outside git); the torch version; whether the CPU has
+    AMX-BF16 (the precision column says what ran)."""
+    path = os.path.abspath(path)
+    with open(path, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()[:12]
+    folder, name = os.path.split(path)
+
+    def git(*args) -> Optional[str]:
+        try:
+            done = subprocess.run(["git", "-C", folder, *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    committed_unchanged = (commit is not None and git("ls-files", "--error-unmatch", "--", name) is not None
+                           and git("diff", "--quiet", "HEAD", "--", name) is not None)
+    return {"code_sha256": digest, "code_commit": commit if committed_unchanged else "",
+            "torch_version": str(torch.__version__), "cpu_amx": cpu_has_amx_bf16()}
 
 
 def save_checkpoint(trainer: Trainer, path: str) -> None:
@@ -1402,7 +1486,9 @@ def write_csv(path: str, rows: list[dict]) -> None:
         raise
 
 
-# --- A run's files are its own (README, Checkpoints) ----------------------------------------------
+# ==================================================================================================
+# A run's files are its own (README, Checkpoints): locks, and what a fresh run or a resume may take.
+# ==================================================================================================
 def same_file(a: str, b: str) -> bool:
     try:
         return bool(a and b) and os.path.samefile(a, b)
@@ -1496,6 +1582,8 @@ def claim_run_files(s: Settings, state: Optional[dict], held: contextlib.ExitSta
 # A resume may change these (README, --resume). The invocation's own ones come from the command line
 # (their defaults if not given), never from the checkpoint; the others keep the run's unless given.
 INVOCATION_SETTINGS = {"threads", "vector", "overwrite", "minutes"}
+
+
 RESUME_MAY_CHANGE = INVOCATION_SETTINGS | {"epochs", "log", "save", "resume", "precision"}
 
 
@@ -1521,7 +1609,9 @@ def resumed_settings(asked: Settings, given: set[str], state: dict) -> Settings:
                                **{n: getattr(asked, n) for n in INVOCATION_SETTINGS})
 
 
-# --- Processes: interrupts, env workers -----------------------------------------------------------
+# ==================================================================================================
+# Processes and signals: Ctrl-C and SIGTERM, env worker processes.
+# ==================================================================================================
 class Terminated(KeyboardInterrupt):
     """SIGTERM, as batch systems and Ray stop a job: handled as Ctrl-C is, exit code 143."""
 
@@ -1596,6 +1686,76 @@ def close_quietly(envs) -> None:
             envs.closed = True  # gymnasium's flag: its __del__ would try (and fail) to close again
 
 
+# ==================================================================================================
+# Presets: schedules, never the method's maths.
+# ==================================================================================================
+# 'paper' is the authors' schedule, the flags' own defaults. 'laptop' is the schedule that
+# results/tune_laptop.py chose by success per wall-clock minute on two CPU cores, for each env family
+# it found one for (results/README.md, "Choosing the laptop schedule"). A preset sets only the flags of
+# PRESET_SETTINGS, and only those not on the command line.
+PRESET_SETTINGS = {"cycles", "episodes", "updates", "batch_size", "eval_episodes", "vector"}
+
+
+PRESETS: dict[str, dict[str, dict]] = {
+    "paper": {},
+    # PointMaze: the study's winner (results/tune_laptop/pointmaze_medium_diverse_gr_hier). Fetch has none:
+    # no schedule of its study left chance within 30 minutes (results/README.md).
+    "laptop": {"PointMaze": {"cycles": 10, "episodes": 2, "updates": 40, "batch_size": 256, "eval_episodes": 20,
+                             "vector": "sync"}},
+}
+
+
+def env_family(env: str) -> str:
+    return next((f for f in ("Fetch", "PointMaze", "HandManipulate") if env.startswith(f)), env)
+
+
+def apply_preset(s: Settings, given: set[str]) -> Settings:
+    """The settings with the preset's schedule for the env's family, except for the flags given."""
+    if s.preset == "paper":
+        return s
+    schedules = PRESETS[s.preset]
+    if env_family(s.env) not in schedules:
+        raise UsageError(f"--preset {s.preset} has schedules for {', '.join(schedules)}, not for '{s.env}': "
+                         "use --preset paper, or give the schedule flags (results/README.md says why)")
+    return dataclasses.replace(s, **{k: v for k, v in schedules[env_family(s.env)].items() if k not in given})
+
+
+# ==================================================================================================
+# The command line: settings checked, parsed, and main.
+# ==================================================================================================
+def check_settings(s: Settings) -> None:
+    for f in dataclasses.fields(s):  # settings from a checkpoint or from code, too, not just the command line
+        value, flag = getattr(s, f.name), "--" + f.name.replace("_", "-")
+        if f.metadata["choices"] and value not in f.metadata["choices"]:
+            raise UsageError(f"{flag} must be one of {', '.join(f.metadata['choices'])}, got {value!r}")
+        if isinstance(value, float) and not math.isfinite(value):  # nan passes every < and > test below
+            raise UsageError(f"{flag} must be a finite number, got {value}")
+    positive = ["epochs", "cycles", "episodes", "batch_size", "buffer_size", "hidden", "metric_dim",
+                "asym_heads", "small_hidden", "capable_hidden", "capable_layers", "hops"]
+    for name in positive:
+        if getattr(s, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(s, name)}")
+    for name in ["updates", "eval_episodes", "threads", "minutes"]:
+        if getattr(s, name) < 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(s, name)}")
+    if s.hops > 16:
+        raise UsageError(f"--hops {s.hops} is far beyond the paper's 1-4; use at most 16")
+    if s.reg is not None and not (s.reg >= 0 and math.isfinite(s.reg)):
+        raise UsageError(f"--reg (lambda) must be a finite number >= 0, got {s.reg}")
+    if not 0 < s.gamma < 1:
+        raise UsageError(f"--gamma must lie in (0, 1), got {s.gamma}")
+    for name in ["rho", "relabel_prob", "random_action_prob"]:
+        if not 0 <= getattr(s, name) <= 1:
+            raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(s, name)}")
+    for name in ["lr", "clip_obs", "clip_normalised", "std_floor"]:
+        if not getattr(s, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be > 0, got {getattr(s, name)}")
+    if s.action_noise < 0 or s.action_penalty < 0:
+        raise UsageError("--action-noise and --action-penalty must be >= 0")
+    if s.agent == "flat" and s.reg:
+        raise UsageError("--reg > 0 needs --agent hier: the flat baseline has no regulariser")
+
+
 METAVARS = {"env": "ID", "log": "PATH", "save": "PATH", "eval": "PATH", "resume": "PATH", "benchmark": "IDS"}
 
 
@@ -1625,44 +1785,6 @@ def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
     parser.error = error  # one line, not argparse's usage dump
     given = vars(parser.parse_args(argv))
     return Settings(**given), set(given)
-
-
-# --- Presets: schedules, never the method's maths ---------------------------------------------------
-# 'paper' is the authors' schedule, the flags' own defaults. 'laptop' is the schedule that
-# results/tune_laptop.py chose by success per wall-clock minute on two CPU cores, for each env family
-# it found one for (results/README.md, "Choosing the laptop schedule"). A preset sets only the flags of
-# PRESET_SETTINGS, and only those not on the command line.
-PRESET_SETTINGS = {"cycles", "episodes", "updates", "batch_size", "eval_episodes", "vector"}
-PRESETS: dict[str, dict[str, dict]] = {
-    "paper": {},
-    # PointMaze: the study's winner (results/tune_laptop/pointmaze_medium_diverse_gr_hier). Fetch has none:
-    # no schedule of its study left chance within 30 minutes (results/README.md).
-    "laptop": {"PointMaze": {"cycles": 10, "episodes": 2, "updates": 40, "batch_size": 256, "eval_episodes": 20,
-                             "vector": "sync"}},
-}
-
-
-def env_family(env: str) -> str:
-    return next((f for f in ("Fetch", "PointMaze", "HandManipulate") if env.startswith(f)), env)
-
-
-def apply_preset(s: Settings, given: set[str]) -> Settings:
-    """The settings with the preset's schedule for the env's family, except for the flags given."""
-    if s.preset == "paper":
-        return s
-    schedules = PRESETS[s.preset]
-    if env_family(s.env) not in schedules:
-        raise UsageError(f"--preset {s.preset} has schedules for {', '.join(schedules)}, not for '{s.env}': "
-                         "use --preset paper, or give the schedule flags (results/README.md says why)")
-    return dataclasses.replace(s, **{k: v for k, v in schedules[env_family(s.env)].items() if k not in given})
-
-
-def available_cores() -> int:
-    return max(1, len(os.sched_getaffinity(0)))
-
-
-def update_threads(s: Settings) -> int:
-    return s.threads if s.threads > 0 else available_cores()
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -1750,6 +1872,9 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
     return 0
 
 
+# ==================================================================================================
+# Benchmark: one epoch per env, timed, with the FLOPs of an update.
+# ==================================================================================================
 def count_update_flops(trainer: Trainer) -> float:
     """Matrix-multiply FLOPs (forward and backward) of one update, counted by torch, on a copy of
     the agent so that the run being measured is not changed by the count."""
