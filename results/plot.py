@@ -101,7 +101,7 @@ def subgoal_episode(trainer, seed: int) -> dict:
             state, goal = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
             latent, _ = mhrl.refine_waypoints(agent.critic, agent.worker, agent.planner, agent.decoder,
                                               state, goal, s.hops, agent.quadrant(raw_state))
-            decoded = [agent.decoder(z) * agent.goal_norm.std + agent.goal_norm.mean for z in latent[1:]]
+            decoded = [agent.goal_norm.denormalise(agent.decoder(z)) for z in latent[1:]]
             waypoints.append(np.concatenate([d.numpy() for d in decoded]))
             obs, _, _, _, info = env.step(agent.act(raw_state, raw_goal)[0] * trainer.info.max_action)
             path.append(obs["achieved_goal"].copy())
@@ -150,16 +150,17 @@ def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 2
     sys.path.insert(0, ROOT)
     import mhrl
 
-    state = mhrl.load_checkpoint(checkpoint)
-    settings = mhrl.settings_from_checkpoint(state)
-    if settings.agent != "hier":
-        raise SystemExit("subgoals: the checkpoint is of a flat agent, which proposes no subgoals")
-    trainer = mhrl.Trainer(settings)
-    trainer.agent.load_state_dict(state["agent"])
-    maze = trainer.env.unwrapped.maze
-    if maze is None:
-        raise SystemExit("subgoals: needs a maze env")
-    runs = [subgoal_episode(trainer, seed) for seed in range(max(episodes, measure))]
+    trainer = mhrl.load_trained(checkpoint)  # acts in its probe env, trainer.env: no envs to open
+    try:
+        if trainer.s.agent != "hier":
+            raise SystemExit("subgoals: the checkpoint is of a flat agent, which proposes no subgoals")
+        maze = trainer.env.unwrapped.maze
+        if maze is None:
+            raise SystemExit("subgoals: needs a maze env")
+        runs = [subgoal_episode(trainer, seed) for seed in range(max(episodes, measure))]
+    finally:
+        trainer.close()
+    settings = trainer.s
     measured = wall_statistics(maze, runs[:measure])
     print(f"{checkpoint}: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
                                         for k, v in measured.items()))
@@ -180,7 +181,7 @@ def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 2
             axis.set_title(f"episode {row} (seed {row}), t = {t}: "
                            f"{'reached' if episode['success'] else 'not reached'}", fontsize=8)
     axes[0, 0].legend(fontsize=6.5, loc="lower left")
-    figure.suptitle(f"{settings.env}, {settings.hops}-hop planner, epoch {state['training']['epoch']}. Over "
+    figure.suptitle(f"{settings.env}, {settings.hops}-hop planner, epoch {trainer.epoch}. Over "
                     f"{measured['episodes']} episodes: success {measured['success']:.2f}; the goal is behind a wall "
                     f"at {measured['goal_behind_wall']:.0%} of steps, and there\nthe worker's subgoal is reachable in a "
                     f"straight line at {measured['subgoal_reachable_when_goal_behind_wall']:.0%}; "
@@ -207,7 +208,7 @@ def decoded_subgoals(agent, episodes: list[dict]) -> dict:
                                            agent.state_norm(state), agent.goal_norm(goal), agent.s.hops,
                                            agent.quadrant(state))
     return {"state": state, "goal": goal, "achieved": steps("achieved_goal"), "subgoal_normalised": subgoal.numpy(),
-            "subgoal": (subgoal * agent.goal_norm.std + agent.goal_norm.mean).numpy()}
+            "subgoal": agent.goal_norm.denormalise(subgoal).numpy()}
 
 
 def push_frame(goal: np.ndarray, achieved: np.ndarray, **points: np.ndarray) -> dict:
@@ -234,7 +235,6 @@ def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) 
     each checkpoint, its evaluation episodes (the seeds of mhrl.py --eval) in the frame of push_frame,
     seen from above and from the side; the medians are printed and in the titles."""
     sys.path.insert(0, ROOT)
-    import dataclasses
     import mhrl
 
     figure, axes = plt.subplots(len(checkpoints), 2, figsize=(10, 3.6 * len(checkpoints)), squeeze=False)
@@ -242,17 +242,14 @@ def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) 
           "subgoal height (m) | subgoals below the table top |")
     print("|---|---|---|---|---|---|---|---|")
     for (top, side), path in zip(axes, checkpoints):
-        state = mhrl.load_checkpoint(path)
-        settings = dataclasses.replace(mhrl.settings_from_checkpoint(state), eval_episodes=n_episodes, threads=1)
-        if settings.agent != "hier" or not settings.env.startswith("FetchPush"):
-            raise SystemExit(f"fetch-subgoals: {path} is not a hierarchical FetchPush checkpoint")
-        trainer = mhrl.Trainer(settings)
+        trainer = mhrl.load_trained(path, eval_episodes=n_episodes, threads=1)
         try:
-            mhrl.restore(trainer, state, path, training=False)
+            if trainer.s.agent != "hier" or not trainer.s.env.startswith("FetchPush"):
+                raise SystemExit(f"fetch-subgoals: {path} is not a hierarchical FetchPush checkpoint")
             trainer.open_envs()
             episodes: list[dict] = []
             success = mhrl.evaluate(trainer.agent, trainer.eval_envs, trainer.info, n_episodes,
-                                    np.random.default_rng([settings.seed, 2]), episodes)
+                                    np.random.default_rng([trainer.s.seed, 2]), episodes)
             steps = decoded_subgoals(trainer.agent, episodes)
             points = push_frame(steps["goal"], steps["achieved"], subgoal=steps["subgoal"], gripper=steps["state"][:, :3])
         finally:
@@ -275,7 +272,7 @@ def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) 
             axis.grid(alpha=0.3)
         side.axhline(-0.025, color="k", lw=1.2, label="table top")
         top.set_aspect("equal", adjustable="datalim")
-        top.set_title(f"{name}, epoch {state['training']['epoch']}: success {success:.2f} over {n_episodes} "
+        top.set_title(f"{name}, epoch {trainer.epoch}: success {success:.2f} over {n_episodes} "
                       f"episodes\nfrom above; median subgoal {medians[1]:.2f} m ahead (goal {medians[0]:.2f}), "
                       f"{medians[2]:.2f} m across", fontsize=8.5)
         side.set_title(f"from the side; median subgoal height {medians[3]:+.2f} m, "

@@ -26,7 +26,6 @@ edited while a batch runs.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import fcntl
 import hashlib
 import os
@@ -39,6 +38,7 @@ import time
 
 import ray
 
+import launch  # results/launch.py
 from jobs import Job, finished, log_rows, read_jobs, read_text, trained_minutes  # results/jobs.py
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -61,27 +61,26 @@ def mhrl_command(python: str, snapshot: str, job: Job, log: str, checkpoint: str
     return [python, snapshot, *job.flags, "--log", log, "--save", checkpoint, "--threads", "1"]
 
 
+def write_atomically(path: str, text: str) -> None:
+    """By rename: never half written. The temporary file is this process's own, as several tasks on
+    one node may write the same snapshot at once. (A log's text is copied as the run wrote it, with
+    mhrl.write_csv: nothing here formats a CSV.)"""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    temporary = f"{path}.{os.getpid()}.tmp"
+    with open(temporary, "w") as file:
+        file.write(text)
+    os.replace(temporary, path)
+
+
 # --- The task: one run of mhrl.py on one CPU of the cluster ------------------------------------------
-def die_with_parent():
-    """A preexec_fn: the child gets SIGTERM when the Ray worker that started it dies, so that stopping
-    the runner (or losing a node) leaves no orphaned training run. (mhrl's checkpoints are written
-    atomically.) libc is loaded here, before the fork: the child only makes the system call."""
-    if not sys.platform.startswith("linux"):
-        return None
-    prctl = ctypes.CDLL(None, use_errno=True).prctl
-    return lambda: prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
-
-
 @ray.remote(num_cpus=1, num_returns="streaming", max_retries=0)
 def run_job(source: str, job: Job, runs_dir: str):
     """Run one job; yield ("started", host), then ("log", text) after each epoch, then
     ("exit", returncode, last lines of output, log text)."""
     os.makedirs(runs_dir, exist_ok=True)
     snapshot = os.path.join(runs_dir, f"mhrl-{hashlib.sha256(source.encode()).hexdigest()[:12]}.py")
-    if not os.path.exists(snapshot):  # written once per node and version of mhrl.py, atomically
-        with open(f"{snapshot}.{os.getpid()}.tmp", "w") as file:
-            file.write(source)
-        os.replace(f"{snapshot}.{os.getpid()}.tmp", snapshot)
+    if not os.path.exists(snapshot):  # written once per node and version of mhrl.py
+        write_atomically(snapshot, source)
     log, checkpoint, out = (os.path.join(runs_dir, job.name + ext) for ext in (".csv", ".pt", ".out"))
     if not os.path.exists(checkpoint) and os.path.exists(log):
         os.remove(log)  # rows of a run that saved no checkpoint cannot be resumed
@@ -90,8 +89,11 @@ def run_job(source: str, job: Job, runs_dir: str):
     with open(out, "w") as output:
         output.write(f"$ {shlex.join(command)}\n")
         output.flush()
-        process = subprocess.Popen(command, cwd=runs_dir, stdout=output, stderr=subprocess.STDOUT,
-                                   stdin=subprocess.DEVNULL, preexec_fn=die_with_parent())
+        # The run gets SIGTERM when this Ray worker dies, so that stopping the runner (or losing a node)
+        # leaves no orphaned training run (results/launch.py).
+        started = launch.dying_with_parent(command) if launch.can_die_with_parent() else command
+        process = subprocess.Popen(started, cwd=runs_dir, stdout=output, stderr=subprocess.STDOUT,
+                                   stdin=subprocess.DEVNULL)
         try:
             sent = None
             while True:
@@ -114,13 +116,6 @@ def run_job(source: str, job: Job, runs_dir: str):
 
 
 # --- The driver ----------------------------------------------------------------------------------
-def write_atomically(path: str, text: str) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(f"{path}.tmp", "w") as file:
-        file.write(text)
-    os.replace(f"{path}.tmp", path)
-
-
 def commit(path: str, message: str) -> str:
     """git add + commit of one file, under a lock shared by every runner of this repository (git
     refuses two commits at once). Returns git's complaint, or '' on success."""

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import glob
 import os
 import sys
@@ -71,11 +70,9 @@ def subgoal_range(agent: mhrl.Agent, episodes: list[dict], clip: float) -> tuple
 
 
 def measure(path: str, n: int) -> str:
-    state = mhrl.load_checkpoint(path)
-    settings = dataclasses.replace(mhrl.settings_from_checkpoint(state), eval_episodes=n, threads=1)
-    trainer = mhrl.Trainer(settings)
+    trainer = mhrl.load_trained(path, eval_episodes=n, threads=1)
+    settings = trainer.s
     try:
-        mhrl.restore(trainer, state, path, training=False)
         trainer.open_envs()
         episodes: list[dict] = []
         unclamped = episode_successes(trainer, n, episodes)
@@ -89,7 +86,7 @@ def measure(path: str, n: int) -> str:
     pick = rng.integers(0, n, (10_000, n))
     low, high = np.percentile((unclamped - clamped)[pick].mean(1), [2.5, 97.5])
     name = os.path.basename(path)[:-3]
-    return (f"| {name} | {state['training']['epoch']} | {settings.precision} | {unclamped.mean():.3f} | "
+    return (f"| {name} | {trainer.epoch} | {settings.precision} | {unclamped.mean():.3f} | "
             f"{clamped.mean():.3f} | {unclamped.mean() - clamped.mean():+.3f} [{low:+.3f}, {high:+.3f}] | "
             f"{beyond:.3f} | {largest:.2f} | {gap:.4f} |")
 

@@ -1,33 +1,26 @@
 """results/laptop_targets.py on made-up logs: which evaluation counts, and what the table says."""
-import csv
 import os
 import sys
 
 import pytest
 
 pytest.importorskip("rliable")
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [HERE, os.path.dirname(HERE)]
 import laptop_targets  # noqa: E402
+import mhrl  # noqa: E402  (its write_csv writes the logs, as a run does)
 import stats  # noqa: E402
-
-
-def write_log(path, rows):
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["epoch", "env_steps", "success_rate", "wall_seconds"])
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def test_a_run_scores_its_last_evaluation_within_30_minutes_and_the_table_judges_the_mean(tmp_path):
     for seed, late in enumerate([0.9, 0.7, 0.8]):
         # --minutes 30 stops at the first epoch end after 30 min: that last row (success 1.0) must not count.
-        write_log(tmp_path / "hier_reg1" / f"seed{seed}.csv",
-                  [{"epoch": 1, "env_steps": 1000, "success_rate": 0.1, "wall_seconds": 900},
-                   {"epoch": 2, "env_steps": 2000, "success_rate": late, "wall_seconds": 1790},
-                   {"epoch": 3, "env_steps": 3000, "success_rate": 1.0, "wall_seconds": 1850}])
-        write_log(tmp_path / "flat" / f"seed{seed}.csv",
-                  [{"epoch": 1, "env_steps": 1000, "success_rate": 0.05 + 0.01 * seed, "wall_seconds": 1700}])
+        mhrl.write_csv(tmp_path / "hier_reg1" / f"seed{seed}.csv",
+                       [{"epoch": 1, "env_steps": 1000, "success_rate": 0.1, "wall_seconds": 900},
+                        {"epoch": 2, "env_steps": 2000, "success_rate": late, "wall_seconds": 1790},
+                        {"epoch": 3, "env_steps": 3000, "success_rate": 1.0, "wall_seconds": 1850}])
+        mhrl.write_csv(tmp_path / "flat" / f"seed{seed}.csv",
+                       [{"epoch": 1, "env_steps": 1000, "success_rate": 0.05 + 0.01 * seed, "wall_seconds": 1700}])
     assert laptop_targets.score(stats.read_log(tmp_path / "hier_reg1" / "seed0.csv")) == (0.9, 1790 / 60, 2000)
     assert laptop_targets.score(stats.read_log(tmp_path / "flat" / "seed0.csv"), minutes=10) is None
     text = "\n".join(laptop_targets.table(str(tmp_path)))

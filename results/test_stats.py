@@ -2,11 +2,15 @@
 from __future__ import annotations
 
 import os
+import sys
 
 import numpy as np
 
 import jobs
 import stats
+
+sys.path.insert(0, os.path.dirname(stats.RESULTS))
+import mhrl  # noqa: E402  (its write_csv writes the logs, as a run does)
 
 
 def test_verdict_is_holds_or_does_not_hold_only_when_the_intervals_separate():
@@ -57,10 +61,9 @@ def test_a_log_whose_job_has_not_finished_is_not_scored_and_its_comparisons_are_
     (tmp_path / "jobs_exp.txt").write_text("# a study\n" + "\n".join(lines) + "\n")
 
     def write_log(method: str, seed: int, epochs: int, success: float) -> None:
-        (tmp_path / "exp" / method).mkdir(parents=True, exist_ok=True)
-        rows = [f"{e},{e * 50000},{success},{e * 60.0}" for e in range(1, epochs + 1)]
-        (tmp_path / "exp" / method / f"seed{seed}.csv").write_text(
-            "epoch,env_steps,success_rate,wall_seconds\n" + "\n".join(rows) + "\n")
+        mhrl.write_csv(tmp_path / "exp" / method / f"seed{seed}.csv",
+                       [{"epoch": e, "env_steps": e * 50000, "success_rate": success, "wall_seconds": e * 60.0}
+                        for e in range(1, epochs + 1)])
     for seed in range(3):
         write_log("flat", seed, 3, 0.1)
     write_log("hier", 0, 3, 0.5)

@@ -44,11 +44,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 RESULTS = os.path.dirname(os.path.abspath(__file__))
 MHRL = os.path.join(os.path.dirname(RESULTS), "mhrl.py")
+sys.path.insert(0, RESULTS)
+import launch  # noqa: E402  (results/launch.py, beside this file)
 POLL_SECONDS = 2.0   # how often a trial reads its run's log
 STOP_GRACE = 5.0     # seconds between SIGTERM and SIGKILL when a trial ends its run
 
@@ -122,15 +123,8 @@ def trial_command(study: dict, trial: dict) -> list[str]:
 
 
 # --- One trial: an mhrl.py run in a subprocess, its log read as it grows --------------------------
-# The run gets SIGTERM when the Ray worker that started it dies (PR_SET_PDEATHSIG, Linux), however
-# it dies, so even a killed worker leaves no training run behind. Set in the child before exec, so
-# no Python runs between fork and exec in a process with many threads. The signal follows the
-# *thread* that forked, hence only used from the worker's main thread (Trainable methods run there).
-LAUNCHER = ("import ctypes, os, signal, sys\n"
-            "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG\n"
-            "if os.getppid() != int(sys.argv[1]):\n"
-            "    sys.exit(143)  # the parent died before the line above\n"
-            "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])\n")
+# The run gets SIGTERM when the Ray worker that started it dies, however it dies, so even a killed
+# worker leaves no training run behind: results/launch.py says how, and why not by a preexec_fn.
 
 
 def read_rows(path: str) -> list[dict]:
@@ -183,10 +177,9 @@ class TrialRun:
         command = trial_command(study, trial)
         with open(os.path.join(self.dir, "command.txt"), "w") as f:
             f.write(shlex.join(command) + "\n")
-        self.parent_death_signal = (sys.platform.startswith("linux")
-                                    and threading.current_thread() is threading.main_thread())
+        self.parent_death_signal = launch.can_die_with_parent()
         if self.parent_death_signal:
-            command = [sys.executable, "-c", LAUNCHER, str(os.getpid()), *command[1:]]
+            command = launch.dying_with_parent(command)
         self.output = open(os.path.join(self.dir, "output.txt"), "w")
         self.started = time.monotonic()
         self.process = subprocess.Popen(command, cwd=self.dir, stdout=self.output, stderr=subprocess.STDOUT,
@@ -387,13 +380,6 @@ def best_text(study: dict, best: dict | None) -> str:
             f"\nthe study: {study['command']}\n")
 
 
-def write_csv(path: str, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def print_summary(study: dict, rows: list[dict], best: dict | None) -> None:
     print(f"\n{study['env']}, {study['agent']} agent: {len(rows)} trials of {study['minutes']:g} min "
           f"(ASHA milestones {', '.join(f'{m:g}' for m in study['asha']['rungs'])} min)")
@@ -416,7 +402,6 @@ def plot_study(out: str) -> str:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    sys.path.insert(0, RESULTS)
     import stats
     with open(os.path.join(out, "search_space.json")) as f:
         record = json.load(f)
@@ -556,6 +541,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{(check.stderr.strip().splitlines() or ['?'])[-1]}", file=sys.stderr)
         return 2
 
+    sys.path.insert(0, os.path.dirname(RESULTS))
+    import mhrl  # its write_csv writes trials.csv: imported now, so that an edit of mhrl.py during the study cannot fail it
     import ray
     from ray import tune
     from ray.tune.search.basic_variant import BasicVariantGenerator
@@ -598,7 +585,7 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = [summarise_trial(study, t, scheduler.stopped.get(t["label"]), errors.get(t["label"], ""))
             for t in trials]
-    write_csv(os.path.join(out, "trials.csv"), rows)
+    mhrl.write_csv(os.path.join(out, "trials.csv"), rows)
     best = choose_best(rows)
     with open(os.path.join(out, "best.txt"), "w") as f:
         f.write(best_text(study, best))
