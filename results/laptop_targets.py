@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import glob
 import os
+import signal
 
 import numpy as np
 
@@ -80,4 +81,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `| head` ends it quietly, as it ends Unix tools
     main()

@@ -18,6 +18,7 @@ import csv
 import dataclasses
 import glob
 import os
+import signal
 import warnings
 
 import numpy as np
@@ -402,4 +403,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `| head` ends it quietly, as it ends Unix tools
     main()

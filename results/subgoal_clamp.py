@@ -22,6 +22,7 @@ import argparse
 import contextlib
 import glob
 import os
+import signal
 import sys
 
 import numpy as np
@@ -107,4 +108,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `| head` ends it quietly, as it ends Unix tools
     main()

@@ -30,3 +30,16 @@ def test_a_run_scores_its_last_evaluation_within_30_minutes_and_the_table_judges
     assert hier.endswith("| 0.90 / 0.90, 0.70 / 0.70, 0.80 / 0.80 |")  # minutes 20-30 hold one evaluation each
     assert "| not met |" in flat and flat.endswith("| 0.05 / 0.05, 0.06 / 0.06, 0.07 / 0.07 |")
     assert "'Hierarchy > flat' within 30 minutes (the rule of results/README.md): **holds**" in text
+
+
+def test_a_reader_that_stops_reading_ends_a_report_script_quietly():
+    """`python results/laptop_targets.py | head -1`: the script ends by SIGPIPE, as Unix tools do,
+    with no BrokenPipeError traceback (every report script of results/ resets SIGPIPE alike)."""
+    import signal
+    import subprocess
+    run = subprocess.Popen([sys.executable, os.path.join(HERE, "laptop_targets.py")],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    run.stdout.readline()
+    run.stdout.close()  # as head does after its line
+    _, err = run.communicate(timeout=120)
+    assert run.returncode in (0, -signal.SIGPIPE) and b"Traceback" not in err, err.decode()
