@@ -1,8 +1,20 @@
 """Tests of mhrl.py: each checks one property the paper (or the authors' runs) states.
 
-Run from this directory with `pytest`. The suite is sized for two shared CPU cores: tiny networks
-everywhere except where a default size is the point of the test.
+Part I, the maths, follows the paper: the networks and the MRN axioms (Sec. 3.4), Eqs. (1), (2),
+(3), (4), (8), (9) and (10), Algorithm 1, Algorithms 2 and 3, and the quadrant ensemble (Sec. 5.4).
+Its tests are marked `maths`: they build networks and agents, and at most run Agent.update, never a
+training run through main() or Trainer.train. They take about fifteen seconds on two cores:
+
+    python -m pytest -m maths -q
+
+Part II, the plumbing: runs, files, interrupts, precision, presets, the command line and bad input,
+the tutorial's quotes, and the one learning run. `python -m pytest test_mhrl.py` runs both parts (a
+few minutes on two cores). Tiny networks everywhere except where a default size is the point.
+
+Every Agent here comes from `make_agent`; the runs through main() use one schedule, `TINY`, except
+the learning run (`LEARNING_RUN`).
 """
+import copy
 import csv
 import dataclasses
 import math
@@ -23,14 +35,14 @@ import mhrl
 torch.set_num_threads(1)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-TINY = ["--cycles", "2", "--episodes", "2", "--updates", "3", "--batch-size", "32", "--eval-episodes", "2",
-        "--hidden", "32", "--threads", "1"]
-TIMING_COLUMNS = {"collect_seconds", "update_seconds", "eval_seconds", "epoch_seconds", "wall_seconds"}
+
+# The mark of every test of Part I (registered in pytest.ini): `pytest -m maths` runs the maths alone.
+maths = pytest.mark.maths
 
 
-# --------------------------------------------------------------------------------------------------
-# Helpers
-# --------------------------------------------------------------------------------------------------
+# ==================================================================================================
+# Helpers: the one way to build an agent, made-up data, the maths written out by hand
+# ==================================================================================================
 def env_info(state_dim=6, goal_dim=3, action_dim=2, horizon=10, has_quadrants=False) -> mhrl.EnvInfo:
     """A made-up task description, so that an Agent can be built without an environment."""
     return mhrl.EnvInfo(env_id="synthetic", state_dim=state_dim, goal_dim=goal_dim, action_dim=action_dim,
@@ -45,17 +57,41 @@ def tiny_settings(**overrides) -> mhrl.Settings:
     return mhrl.Settings(**base)
 
 
-def random_networks(seed, S=6, G=3, A=2, d=32, experts=1, critic="mrn"):
-    """Critic, worker, planner and decoder with random weights (a random planner: any output)."""
-    torch.manual_seed(seed)
-    if critic == "mrn":
-        net = mhrl.MRNCritic(S, A, G, hidden=d, metric_dim=8, asym_heads=8)
+# Values that keep a wrong line visible where a default would hide it: gamma = 0.8, so that the TD
+# clamp at -1/(1-gamma) = -5 binds on some rows; lambda = 0.37 and an action penalty of 0.3, not 1.
+REVEALING = dict(gamma=0.8, reg=0.37, action_penalty=0.3, batch_size=16)
+
+
+def make_agent(seed=0, info=None, *, settings=None, fitted=False, distinct_targets=False, **overrides) -> mhrl.Agent:
+    """The one way this file builds an Agent: torch seeded with `seed`, then mhrl.Agent(settings, info).
+
+    settings: tiny_settings with REVEALING unless given (a test of default sizes passes mhrl.Settings);
+    overrides change either. info: env_info(has_quadrants=True) unless given. fitted: the normalisers
+    are fitted to random data (mean and std far from 0 and 1), so that a test can tell which
+    normaliser, if any, an input went through. distinct_targets: the target nets are moved away from
+    the online ones, so that a test can tell which net a computation used."""
+    info = info or env_info(has_quadrants=True)
+    if settings is None:
+        settings = tiny_settings(**{**REVEALING, **overrides})
     else:
-        net = mhrl.ConcatCritic(S, A, G, hidden=d)
-    worker = mhrl.Worker(S, G, A, [16], experts=experts)
-    planner = mhrl.Planner(d, d)
-    decoder = mhrl.Decoder(d, G, d)
-    return net, worker, planner, decoder
+        settings = dataclasses.replace(settings, **overrides)
+    torch.manual_seed(seed)
+    agent = mhrl.Agent(settings, info)
+    if fitted:
+        rng = np.random.default_rng(seed)
+        agent.state_norm.update(rng.normal(0.5, 2.0, (200, info.state_dim)))
+        agent.goal_norm.update(rng.normal(-0.3, 0.7, (200, info.goal_dim)))
+    if distinct_targets:
+        with torch.no_grad():
+            for target in (agent.critic_target, agent.worker_target):
+                for p in target.parameters():
+                    p.add_(0.3 * torch.randn_like(p))
+    return agent
+
+
+def networks(agent: mhrl.Agent):
+    """(critic, worker, planner, decoder): the tests of one function of the maths take them from an agent."""
+    return agent.critic, agent.worker, agent.planner, agent.decoder
 
 
 def synthetic_batch(info: mhrl.EnvInfo, B: int, seed: int):
@@ -73,140 +109,6 @@ def synthetic_batch(info: mhrl.EnvInfo, B: int, seed: int):
     return batch, triplets
 
 
-def snapshot(module: torch.nn.Module) -> list[torch.Tensor]:
-    return [p.detach().clone() for p in module.parameters()]
-
-
-def unchanged(module: torch.nn.Module, before: list[torch.Tensor]) -> bool:
-    return all(torch.equal(p, q) for p, q in zip(module.parameters(), before))
-
-
-def read_csv(path):
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def run_main(capsys, args):
-    """mhrl.main in-process: (return code, stdout, stderr)."""
-    rc = mhrl.main(args)
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-# --------------------------------------------------------------------------------------------------
-# 1. MRN critic (Sec. 3.4): -Q is a quasipseudometric for any weights
-# --------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_mrn_distance_is_nonnegative_zero_on_diagonal_and_satisfies_triangle_inequality(seed):
-    """d >= 0, d(z, z) = 0 and d(a, c) <= d(a, b) + d(b, c) for random latents and random weights."""
-    torch.manual_seed(seed)
-    critic = mhrl.MRNCritic(5, 2, 3, hidden=32, metric_dim=8, asym_heads=8)
-    with torch.no_grad():
-        for p in critic.parameters():  # weights far from the default init, to cover "any weights"
-            p.normal_(0.0, 0.5 + seed)
-        a, b, c = (3.0 * torch.randn(4000, 32) for _ in range(3))
-        a[:1000] = a[:1000].relu()  # encoder latents are non-negative (LayerNorm + ReLU)
-        d_ab, d_bc, d_ac = critic.latent_distance(a, b), critic.latent_distance(b, c), critic.latent_distance(a, c)
-        assert (d_ab >= 0).all() and (d_ac >= 0).all()
-        assert torch.equal(critic.latent_distance(a, a), torch.zeros(len(a)))
-        slack = d_ab + d_bc - d_ac
-        assert (slack >= -1e-5 * (1.0 + d_ac)).all(), f"triangle inequality broken by {-slack.min():.3g}"
-        # The bound is not vacuous: some triples come close to equality (relative slack < 50%).
-        assert (slack / (d_ab + d_bc)).min() < 0.5
-
-
-def test_mrn_distance_can_be_asymmetric_and_only_through_its_asymmetric_heads():
-    """d(a, b) != d(b, a) for a concrete pair; the symmetric part phi is symmetric, the gap is h's."""
-    torch.manual_seed(0)
-    critic = mhrl.MRNCritic(5, 2, 3, hidden=32, metric_dim=8, asym_heads=8)
-    with torch.no_grad():
-        a, b = torch.randn(1, 32).relu(), torch.randn(1, 32).relu()
-        (phi_a, h_a), (phi_b, h_b) = critic.heads(a), critic.heads(b)
-        d_ab, d_ba = critic.latent_distance(a, b).item(), critic.latent_distance(b, a).item()
-        sym = torch.linalg.vector_norm(phi_a - phi_b).item()
-        asym_ab, asym_ba = (h_a - h_b).relu().max().item(), (h_b - h_a).relu().max().item()
-    assert abs(d_ab - d_ba) > 1e-3, (d_ab, d_ba)
-    assert d_ab == pytest.approx(sym + asym_ab, rel=1e-6) and d_ba == pytest.approx(sym + asym_ba, rel=1e-6)
-    assert d_ab - d_ba == pytest.approx(asym_ab - asym_ba, abs=1e-5)
-
-
-# --------------------------------------------------------------------------------------------------
-# 2. The N-hop objective (Eq. 8) is bounded by the direct path (Eq. 9 applied N times)
-# --------------------------------------------------------------------------------------------------
-def direct_value(critic, worker, planner, decoder, state, goal, hops, quadrant=None, first_context=None):
-    """Q(z1, z_w^(0)) with z1 = e1(s, pi_ll(s, D(z_w^(N)))), the context planner_objective ends with."""
-    waypoints, subgoal = mhrl.refine_waypoints(critic, worker, planner, decoder, state, goal, hops, quadrant,
-                                               first_context=first_context)
-    z1_final = critic.encode_state_action(state, worker(state, subgoal, quadrant))
-    return -critic.latent_distance(z1_final, waypoints[0])
-
-
-@pytest.mark.parametrize("hops", [1, 2, 4])
-def test_n_hop_objective_never_exceeds_direct_q(hops):
-    """planner_objective <= Q(z1_final, z_w^(0)) for random nets, before and after training the planner."""
-    for seed in range(3):
-        critic, worker, planner, decoder = random_networks(seed)
-        state, goal = torch.randn(512, 6), torch.randn(512, 3)
-        first_context = critic.encode_state_action(state, worker(state, goal)).detach()
-        optimiser = torch.optim.Adam(planner.parameters(), lr=1e-2)
-        for step in range(31):
-            with mhrl.frozen(critic, worker, decoder):
-                objective = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, hops, None,
-                                                   first_context=first_context)
-            if step % 10 == 0:  # the bound holds whatever the planner outputs, trained or not
-                with torch.no_grad():
-                    bound = direct_value(critic, worker, planner, decoder, state, goal, hops,
-                                         first_context=first_context)
-                excess = objective.detach() - bound
-                assert (excess <= 1e-5 * (1.0 + bound.abs())).all(), f"seed {seed}, step {step}: {excess.max()}"
-            optimiser.zero_grad()
-            (-objective.mean()).backward()
-            optimiser.step()
-
-
-def adversarial_excess(critic_kind: str) -> float:
-    """max over a batch of J - Q_direct after choosing the critic's distance weights to maximise it."""
-    critic, worker, planner, decoder = random_networks(0, critic=critic_kind)
-    state, goal = torch.randn(256, 6), torch.randn(256, 3)
-    heads = critic.f if critic_kind == "concat" else torch.nn.ModuleList([critic.phi, critic.h])
-    optimiser = torch.optim.Adam(heads.parameters(), lr=1e-2)
-    for step in range(101):
-        excess = (mhrl.planner_objective(critic, worker, planner, decoder, state, goal, 2)
-                  - direct_value(critic, worker, planner, decoder, state, goal, 2))
-        if step == 100:
-            return excess.max().item()
-        optimiser.zero_grad()
-        (-excess.mean()).backward()
-        optimiser.step()
-
-
-def test_concat_critic_does_not_bound_the_n_hop_objective_but_mrn_does():
-    """Weights chosen to push J above the direct Q succeed for the Eq. (10) critic, never for MRN."""
-    assert adversarial_excess("concat") > 0.1
-    assert adversarial_excess("mrn") <= 1e-4
-
-
-# --------------------------------------------------------------------------------------------------
-# 3. Trajectory regulariser L_Delta (Eq. 2)
-# --------------------------------------------------------------------------------------------------
-def test_trajectory_regulariser_is_zero_when_q_is_additive_along_the_path():
-    """L_Delta = 0 when q_ij + q_jk == q_ik for every triplet, whatever the spans."""
-    q_ij, q_jk = -torch.tensor([1.0, 2.5, 0.0, 7.0]), -torch.tensor([3.0, 0.5, 4.0, 2.0])
-    span = torch.tensor([2.0, 3.0, 10.0, 48.0])
-    assert mhrl.trajectory_regulariser(q_ij, q_jk, q_ij + q_jk, span).item() == 0.0
-
-
-def test_trajectory_regulariser_matches_hand_computation_with_squared_span_denominator():
-    """L_Delta = mean((q_ij + q_jk - q_ik)^2 / (k - i)^2), checked on three triplets by hand."""
-    q_ij, q_jk, q_ik = torch.tensor([-1.0, -2.0, -4.0]), torch.tensor([-3.0, -1.0, -4.0]), torch.tensor([-3.0, -5.0, -5.0])
-    span = torch.tensor([2.0, 5.0, 3.0])
-    # residuals -1, 2, -3 -> 1/4, 4/25, 9/9 -> mean (0.25 + 0.16 + 1) / 3
-    assert mhrl.trajectory_regulariser(q_ij, q_jk, q_ik, span).item() == pytest.approx((0.25 + 0.16 + 1.0) / 3)
-
-
-# --------------------------------------------------------------------------------------------------
-# 4. HER 'future' relabelling, with rewards from the real env's compute_reward
-# --------------------------------------------------------------------------------------------------
 def coded_episodes(n, T, state_dim, goal_dim, action_dim, spacing):
     """Episodes whose every entry names where it came from: achieved_goal[e, t] = (e, spacing * t, 0...),
     the desired goal is (e, -100 - t, 7...), state[e, t] = (e, t, ...), action[e, t] = (e, t) / 1000."""
@@ -222,267 +124,22 @@ def coded_episodes(n, T, state_dim, goal_dim, action_dim, spacing):
     return {"state": state, "achieved_goal": achieved, "goal": goal, "action": action}
 
 
-@pytest.mark.parametrize("env_id, shift", [("FetchPush-v4", 0.0), ("PointMaze_Medium_Diverse_GR-v3", -1.0)])
-def test_her_relabels_with_later_achieved_goals_of_the_same_episode_and_env_rewards(env_id, shift):
-    """HER goals come from t' in t+1..T of the same episode, with probability ~relabel_prob, and the
-    reward is the env's compute_reward of (achieved goal at t+1, goal), shifted to {-1, 0}."""
-    trainer = mhrl.Trainer(tiny_settings(env=env_id))
-    info = trainer.info
-    spacing = 0.03 if env_id.startswith("Fetch") else 0.3  # success radius 0.05 / 0.45: t+1 and t+2 succeed
-    n, T = 6, 12
-    episodes = coded_episodes(n, T, info.state_dim, info.goal_dim, info.action_dim, spacing)
-    rng = np.random.default_rng(0)
-    batch = mhrl.sample_her_transitions(episodes, n, 20000, rng, 0.8, trainer.reward_fn)
-    episode, t, goal = batch["episode"], batch["t"], batch["goal"]
-    # Transitions are (s_t, a_t, s_{t+1}) of one episode.
-    np.testing.assert_array_equal(batch["state"][:, :2], np.stack([episode, t], 1))
-    np.testing.assert_array_equal(batch["next_state"][:, :2], np.stack([episode, t + 1], 1))
-    np.testing.assert_allclose(batch["action"][:, :2] * 1000, np.stack([episode, t], 1), atol=1e-3)
-    # Every stored episode and every time step t in 0..T-1 is drawn.
-    assert set(np.unique(episode)) == set(range(n)) and set(np.unique(t)) == set(range(T))
-    relabelled = goal[:, 1] > -50
-    assert abs(relabelled.mean() - 0.8) < 0.03
-    # Relabelled goals: an achieved goal of the same episode, from a later step t' in t+1..T.
-    np.testing.assert_array_equal(goal[:, 0], episode)
-    future_t = np.rint(goal[relabelled, 1] / spacing).astype(int)
-    np.testing.assert_allclose(goal[relabelled, 1], spacing * future_t, atol=1e-5)
-    t_relabelled = t[relabelled]
-    assert (future_t >= t_relabelled + 1).all() and (future_t <= T).all()
-    assert (future_t == T).any() and (future_t == t_relabelled + 1).any()  # both ends are drawn
-    for step in range(T):  # and from every t, every t' in t+1..T (T included, not only from t = T-1)
-        assert set(np.unique(future_t[t_relabelled == step])) == set(range(step + 1, T + 1)), f"t = {step}"
-    np.testing.assert_array_equal(goal[relabelled, 2:], 0.0)
-    # The others keep the episode's own goal at t.
-    np.testing.assert_array_equal(goal[~relabelled, 1], -100.0 - t[~relabelled])
-    # Rewards: the real env's compute_reward, shifted so that success is 0 and failure -1.
-    env = mhrl.import_gymnasium().make(env_id)
-    next_achieved = episodes["achieved_goal"][episode, t + 1]
-    expected = np.asarray(env.unwrapped.compute_reward(next_achieved, goal, None), np.float64) + shift
-    np.testing.assert_array_equal(batch["reward"], expected.astype(np.float32))
-    assert set(np.unique(batch["reward"])) == {-1.0, 0.0}
-    # Relabelling with the very next achieved goal (t' = t + 1) is a success by construction.
-    assert (batch["reward"][relabelled][future_t == t_relabelled + 1] == 0).all()
-    env.close()
+def snapshot(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
 
 
-# --------------------------------------------------------------------------------------------------
-# 5. Triplets for L_Delta
-# --------------------------------------------------------------------------------------------------
-def test_triplets_are_ordered_time_steps_of_one_episode_with_its_achieved_goals():
-    """i < j < k <= T - 1 in one episode, span = k - i, goals = achieved goals at j and k of that episode."""
-    n, T = 7, 50
-    episodes = coded_episodes(n, T, 4, 2, 2, spacing=1.0)
-    triplets = mhrl.sample_triplets(episodes, n, 20000, np.random.default_rng(0))
-    e, i, j, k = triplets["episode"], triplets["i"], triplets["j"], triplets["k"]
-    assert ((0 <= i) & (i < j) & (j < k) & (k <= T - 1)).all()
-    np.testing.assert_array_equal(triplets["span"], (k - i).astype(np.float32))
-    assert set(np.unique(k - i)) == set(range(2, T))  # every span in {2, ..., T-1}
-    # Every episode; for a span L every start i in [0, T - L) and every j - i in 1..L-1 is drawn.
-    assert set(np.unique(e)) == set(range(n))
-    assert set(np.unique(i[k - i == 40])) == set(range(T - 40))
-    assert set(np.unique(j[k - i == 5] - i[k - i == 5])) == {1, 2, 3, 4}
-    np.testing.assert_array_equal(triplets["goal_j"], np.stack([e, j], 1).astype(np.float32))
-    np.testing.assert_array_equal(triplets["goal_k"], np.stack([e, k], 1).astype(np.float32))
-    np.testing.assert_array_equal(triplets["state_i"][:, :2], np.stack([e, i], 1))
-    np.testing.assert_array_equal(triplets["state_j"][:, :2], np.stack([e, j], 1))
-    np.testing.assert_allclose(triplets["action_i"] * 1000, np.stack([e, i], 1), atol=1e-3)
-    np.testing.assert_allclose(triplets["action_j"] * 1000, np.stack([e, j], 1), atol=1e-3)
+def unchanged(module: torch.nn.Module, before: list[torch.Tensor]) -> bool:
+    return all(torch.equal(p, q) for p, q in zip(module.parameters(), before))
 
 
-# --------------------------------------------------------------------------------------------------
-# 6. Temporary freezes (Algorithm 1 lines 11-16)
-# --------------------------------------------------------------------------------------------------
-def test_planner_step_under_freeze_moves_only_the_planner():
-    """Backward + Adam step of Eq. (8) under frozen(critic, worker, decoder) leaves them bit-identical."""
-    critic, worker, planner, decoder = random_networks(0)
-    state, goal = torch.randn(64, 6), torch.randn(64, 3)
-    before = {m: snapshot(m) for m in (critic, worker, planner, decoder)}
-    optimiser = torch.optim.Adam(planner.parameters(), lr=1e-3)
-    with mhrl.frozen(critic, worker, decoder):
-        objective = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, 2)
-    (-objective.mean()).backward()
-    optimiser.step()
-    for m in (critic, worker, decoder):
-        assert unchanged(m, before[m]) and all(p.grad is None for p in m.parameters())
-        assert all(p.requires_grad for p in m.parameters())  # the freeze was only temporary
-    assert all(p.grad is not None for p in planner.parameters())
-    assert not unchanged(planner, before[planner])
+def layer_types(net):
+    return [type(m).__name__ for m in net]
 
 
-def test_decoder_loss_sends_no_gradient_into_e2():
-    """As in Agent.update, z_goal = e2(s, g) is computed without gradient, so L_D cannot move e2."""
-    critic, _, _, decoder = random_networks(0)
-    state, goal = torch.randn(64, 6), torch.randn(64, 3)
-    with torch.no_grad():
-        z_goal = critic.encode_goal(state, goal)
-    mhrl.decoder_loss(decoder(z_goal), goal).backward()
-    assert all(p.grad is None for p in critic.parameters())
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in decoder.net[-1].parameters())
-
-
-@pytest.mark.parametrize("agent, worker", [("hier", "small"), ("hier", "quadrants"), ("flat", "capable")])
-def test_each_update_step_changes_only_its_own_network(monkeypatch, agent, worker):
-    """In Agent.update the critic step moves only the critic, the decoder step only the decoder, the
-    planner step only the planner, the worker step only the worker; targets move only in update_targets."""
-    info = env_info(has_quadrants=True)
-    hier = agent == "hier"
-    s = tiny_settings(agent=agent, worker=worker)
-    a = mhrl.Agent(s, info)
-    names = ["critic", "worker", "planner", "decoder", "critic_target", "worker_target"]
-    record = []
-    original_step = a._step
-
-    def watched_step(name, loss):
-        before = {n: snapshot(getattr(a, n)) for n in names}
-        original_step(name, loss)
-        changed = {n for n in names if not unchanged(getattr(a, n), before[n])}
-        record.append((name, changed))
-
-    monkeypatch.setattr(a, "_step", watched_step)
-    for seed in range(3):
-        batch, triplets = synthetic_batch(info, 64, seed)
-        a.update(batch, triplets if hier else None)
-    expected_order = ["critic", "decoder", "planner", "worker"] if hier else ["critic", "worker"]
-    assert [name for name, _ in record] == expected_order * 3
-    for name, changed in record:
-        assert changed == {name}, f"the {name} step changed {sorted(changed)}"
-    before = {n: snapshot(getattr(a, n)) for n in names}
-    a.update_targets()
-    changed = {n for n in names if not unchanged(getattr(a, n), before[n])}
-    assert changed == {"critic_target", "worker_target"}
-
-
-def test_target_update_is_polyak_with_rho_on_the_target():
-    """update_targets sets theta' <- rho theta' + (1 - rho) theta for critic and worker."""
-    agent = mhrl.Agent(tiny_settings(rho=0.9), env_info())
-    with torch.no_grad():
-        for p in list(agent.critic.parameters()) + list(agent.worker.parameters()):
-            p.add_(1.0)
-    pairs = [(agent.critic, agent.critic_target), (agent.worker, agent.worker_target)]
-    expected = [[0.9 * t + 0.1 * p for p, t in zip(net.parameters(), target.parameters())] for net, target in pairs]
-    agent.update_targets()
-    for (_, target), wanted in zip(pairs, expected):
-        for t, w in zip(target.parameters(), wanted):
-            torch.testing.assert_close(t, w, rtol=0, atol=1e-6)
-
-
-# --------------------------------------------------------------------------------------------------
-# 7. Quadrant ensemble (Sec. 5.4)
-# --------------------------------------------------------------------------------------------------
-def test_quadrant_of_numbers_the_four_sign_patterns_of_x_and_y():
-    """quadrant_of gives 0..3 by the signs of (x, y) and ignores the other state entries."""
-    states = np.array([[-1.0, -2.0, 9, 9], [1.0, -2.0, -9, 9], [-1.0, 2.0, 9, -9], [1.0, 2.0, -9, -9],
-                       [0.0, 0.0, 0, 0]])
-    np.testing.assert_array_equal(mhrl.quadrant_of(states), [0, 1, 2, 3, 3])
-
-
-def test_quadrant_worker_routes_each_row_to_its_quadrants_expert_only():
-    """Worker(experts=4): a row's action is tanh(expert[q](row)), and its loss reaches expert q only."""
-    torch.manual_seed(0)
-    worker = mhrl.Worker(4, 2, 2, [8], experts=4)
-    raw = torch.randn(40, 4)
-    state, goal = raw, torch.randn(40, 2)
-    quadrant = torch.from_numpy(mhrl.quadrant_of(raw.numpy()))
-    assert set(quadrant.tolist()) == {0, 1, 2, 3}
-    action = worker(state, goal, quadrant)
-    x = torch.cat([state, goal], -1)
-    for row in range(40):
-        expected = torch.tanh(worker.experts[int(quadrant[row])](x[row:row + 1]))[0]
-        torch.testing.assert_close(action[row], expected, rtol=0, atol=1e-6)
-    for row in range(8):
-        worker.zero_grad(set_to_none=True)
-        worker(state, goal, quadrant)[row].sum().backward()
-        for q, expert in enumerate(worker.experts):
-            reached = any(p.grad is not None and p.grad.abs().sum() > 0 for p in expert.parameters())
-            assert reached == (q == int(quadrant[row])), f"row {row} (quadrant {quadrant[row]}) reached expert {q}"
-
-
-def test_agent_routes_by_the_raw_position_not_the_normalised_one():
-    """Agent.act picks the expert from the raw (x, y) sign even when normalisation flips the sign."""
-    torch.manual_seed(0)
-    a = mhrl.Agent(tiny_settings(agent="flat", worker="quadrants", reg=None), env_info(4, 2, 2, has_quadrants=True))
-    a.state_norm.update(np.array([[5.0, 5.0, 0, 0], [7.0, 7.0, 1, 1]]))  # mean x, y = 6: signs flip
-    raw_state = np.array([[1.0, 2.0, 0.3, 0.1], [-1.0, 3.0, 0.0, 0.2], [2.0, -1.0, 0.5, 0.5]], np.float32)
-    raw_goal = np.zeros((3, 2), np.float32)
-    action = a.act(raw_state, raw_goal)
-    x = torch.cat([a.state_norm(raw_state), a.goal_norm(raw_goal)], -1)
-    for row, q in enumerate(mhrl.quadrant_of(raw_state)):
-        expected = torch.tanh(a.worker.experts[q](x[row:row + 1]))[0].detach().numpy()
-        np.testing.assert_allclose(action[row], expected, atol=1e-6)
-
-
-def test_td_target_takes_the_next_action_from_the_next_states_quadrant(monkeypatch):
-    """In Agent.update the target worker acts on s' with the quadrant of s' (raw), the worker on s with s's."""
-    info = env_info(4, 2, 2, has_quadrants=True)
-    agent = mhrl.Agent(tiny_settings(agent="hier", worker="quadrants"), info)
-    batch, triplets = synthetic_batch(info, 64, 0)
-    batch["next_state"][:, :2] = -batch["state"][:, :2]  # every transition changes quadrant
-    calls = {"worker": [], "worker_target": []}
-    for name in calls:
-        module = getattr(agent, name)
-        def record(module, args, kwargs, name=name):
-            calls[name].append((args[2] if len(args) > 2 else kwargs["quadrant"]).clone())
-        module.register_forward_pre_hook(record, with_kwargs=True)
-    agent.update(batch, triplets)
-    np.testing.assert_array_equal(calls["worker_target"][0].numpy(), mhrl.quadrant_of(batch["next_state"]))
-    for quadrant in calls["worker"]:  # Eq. (3) and every context of Eq. (8) are at s
-        np.testing.assert_array_equal(quadrant.numpy(), mhrl.quadrant_of(batch["state"]))
-
-
-@pytest.mark.parametrize("env_id", ["FetchPush-v4", "PointMaze_Medium_Diverse_GR-v3"])
-def test_four_small_workers_have_fewer_parameters_than_one_capable_worker(env_id):
-    """With the default sizes (8 vs 3 x 256), the quadrant ensemble is far smaller than the capable worker."""
-    _, info = mhrl.probe_env(env_id)
-    def count(worker):  # worker sizes are the Settings defaults; hidden only shrinks the critic here
-        return sum(p.numel() for p in mhrl.Agent(mhrl.Settings(worker=worker, hidden=8), info).worker.parameters())
-
-    small, quadrants, capable = count("small"), count("quadrants"), count("capable")
-    assert quadrants == 4 * small
-    assert quadrants < capable / 10, (quadrants, capable)
-
-
-# --------------------------------------------------------------------------------------------------
-# 8. Acting: Algorithm 3 with N = 1 is Algorithm 2
-# --------------------------------------------------------------------------------------------------
-def test_one_hop_action_selection_is_algorithm_2():
-    """Agent.act with hops = 1 and no noise returns Algorithm 2's action, written out line by line.
-
-    The decoder is scaled up so that decoded subgoals leave the normaliser's +-5 on many rows: the
-    worker gets them as they are (tutorial Sec. 8 item 2), and a clamp would fail the test."""
-    info = env_info(6, 3, 2)
-    torch.manual_seed(0)
-    agent = mhrl.Agent(tiny_settings(agent="hier", hops=1), info)
-    rng = np.random.default_rng(0)
-    agent.state_norm.update(rng.normal(2.0, 3.0, (100, 6)))
-    agent.goal_norm.update(rng.normal(-1.0, 0.5, (100, 3)))
-    with torch.no_grad():
-        agent.decoder.net[-1].weight.mul_(40.0)
-    raw_state, raw_goal = rng.normal(2.0, 3.0, (200, 6)), rng.normal(-1.0, 0.5, (200, 3))
-    critic, worker, planner, decoder = agent.critic, agent.worker, agent.planner, agent.decoder
-    with torch.no_grad():
-        s_t, g_final = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
-        z_goal = critic.e2(torch.cat([s_t, g_final], -1))  # line 3
-        a_est = worker(s_t, g_final)  # line 4
-        z1 = critic.e1(torch.cat([s_t, a_est], -1))  # line 5
-        z_sub = planner(z1, z_goal)  # line 6
-        g_sub = decoder(z_sub)  # line 7
-        assert (g_sub.abs() > agent.s.clip_normalised).any(dim=1).float().mean() > 0.1
-        a_t = worker(s_t, g_sub)  # line 8
-    np.testing.assert_allclose(agent.act(raw_state, raw_goal), a_t.numpy(), rtol=0, atol=1e-6)
-
-
-# --------------------------------------------------------------------------------------------------
-# 8b. One line of maths, one test
-# --------------------------------------------------------------------------------------------------
-# Each test below pins one piece of the method's maths to a value computed independently here: by
-# hand on tiny inputs, or written out from the equation with the networks' parts (e1, e2, phi, h,
-# f), never through the function under test; the worker, planner and decoder modules and the
-# normalisers are called as they are, each being checked on its own here or above. The update tests
-# run one Agent.update and compare each optimiser step's gradient with the gradient of the loss
-# written out from its equation, on the networks as they were just before that step. The settings
-# avoid values that would hide a wrong line: lambda = 0.37 and action penalty 0.3 (not 1), gamma =
-# 0.8 (so the TD clamp at -1/(1-gamma) = -5 binds on some rows), fitted normalisers (not identity),
-# and target nets that differ from the online ones.
+# --- The maths written out, for the tests of Part I to compare with ------------------------------
+# Each is written from the equation with the networks' parts (e1, e2, phi, h, f), never through the
+# function under test; the worker, planner and decoder modules are called as they are, each being
+# checked on its own in Part I.
 def hand_distance(critic, z_a, z_b):
     """d(z_a, z_b) from the critic's parts: Sec. 3.4 for MRN, Eq. (10) for the concat critic."""
     if isinstance(critic, mhrl.MRNCritic):
@@ -514,33 +171,18 @@ def hand_eq_8(critic, worker, planner, decoder, state, goal, quadrant, hops, fir
     return sum(legs) - hand_distance(critic, z1, z_previous)
 
 
-def layer_types(net):
-    return [type(m).__name__ for m in net]
+def direct_value(critic, worker, planner, decoder, state, goal, hops, quadrant=None, first_context=None):
+    """Q(z1, z_w^(0)) with z1 = e1(s, pi_ll(s, D(z_w^(N)))), the context planner_objective ends with."""
+    waypoints, subgoal = mhrl.refine_waypoints(critic, worker, planner, decoder, state, goal, hops, quadrant,
+                                               first_context=first_context)
+    z1_final = critic.encode_state_action(state, worker(state, subgoal, quadrant))
+    return -critic.latent_distance(z1_final, waypoints[0])
 
 
 def agent_twin(agent):
-    """A new Agent with a copy of the agent's networks and normalisers."""
-    twin = mhrl.Agent(agent.s, agent.info)
-    twin.load_state_dict(agent.state_dict(with_training_state=False))
-    return twin
-
-
-def prepared_agent(seed=0, info=None, **overrides):
-    """An Agent whose normalisers are fitted (not identity) and whose target nets differ from the
-    online ones, so that a test can tell which normaliser and which net a computation used."""
-    info = info or env_info(has_quadrants=True)
-    settings = dict(gamma=0.8, reg=0.37, action_penalty=0.3, batch_size=16)
-    settings.update(overrides)
-    torch.manual_seed(seed)
-    agent = mhrl.Agent(tiny_settings(**settings), info)
-    rng = np.random.default_rng(seed)
-    agent.state_norm.update(rng.normal(0.5, 2.0, (200, info.state_dim)))
-    agent.goal_norm.update(rng.normal(-0.3, 0.7, (200, info.goal_dim)))
-    with torch.no_grad():
-        for target in (agent.critic_target, agent.worker_target):
-            for p in target.parameters():
-                p.add_(0.3 * torch.randn_like(p))
-    return agent
+    """A copy of the agent (networks, normalisers, optimisers), taken before an optimiser step: not a
+    new build, the same settings, weights and statistics."""
+    return copy.deepcopy(agent)
 
 
 def recorded_update(agent, batch, triplets):
@@ -577,7 +219,7 @@ def assert_gradient_of(loss, module, recorded, what):
 
 
 def inputs_of(agent, batch):
-    """The normalised minibatch as Agent.update should see it (normalisers checked on their own below)."""
+    """The normalised minibatch as Agent.update should see it (the normalisers have tests of their own)."""
     return (agent.state_norm(batch["state"]), agent.state_norm(batch["next_state"]), agent.goal_norm(batch["goal"]),
             torch.from_numpy(batch["action"]), torch.from_numpy(batch["reward"]))
 
@@ -586,7 +228,21 @@ def quadrants_of(agent, raw_state):
     return torch.from_numpy(mhrl.quadrant_of(raw_state)) if agent.s.worker == "quadrants" else None
 
 
-# --- Networks --------------------------------------------------------------------------------------
+# ##################################################################################################
+# PART I. THE MATHS, in the paper's order. Every test is @maths: none trains through main().
+# ##################################################################################################
+# Each test pins one piece of the method's maths to a value computed independently: by hand on tiny
+# inputs, or written out from the equation (the hand_* helpers above). The update tests run one
+# Agent.update and compare each optimiser step's gradient (recorded through Agent._step) with the
+# gradient of the loss written out from its equation, on the networks as they were just before that
+# step. The settings avoid values that would hide a wrong line: lambda = 0.37 (not 1), REVEALING's
+# gamma and action penalty, fitted normalisers (not identity), and target nets that differ from the
+# online ones (make_agent's fitted and distinct_targets).
+
+# ==================================================================================================
+# Sec. 3.4: the networks, and the MRN critic's d = d_sym + d_asym, a quasipseudometric for any weights
+# ==================================================================================================
+@maths
 def test_every_network_has_the_layer_pattern_and_sizes_of_the_authors_runs():
     """Hidden layers are Linear -> LayerNorm -> ReLU; e1, e2 and the planner end with LayerNorm + ReLU
     (non-negative latents in one space); phi, h, the decoder and the worker end with a Linear layer."""
@@ -594,7 +250,7 @@ def test_every_network_has_the_layer_pattern_and_sizes_of_the_authors_runs():
     assert layer_types(mhrl.mlp([3, 4, 5])) == block + ["Linear"]
     assert layer_types(mhrl.mlp([3, 4, 5, 6], end_with_layer_norm_relu=True)) == block * 3
     S, G, A = 6, 3, 2
-    agent = mhrl.Agent(tiny_settings(), env_info(S, G, A))
+    agent = make_agent(info=env_info(S, G, A))
     critic, H = agent.critic, agent.s.hidden
     for net, n_in in [(critic.e1, S + A), (critic.e2, S + G), (agent.planner.net, 2 * H)]:
         assert layer_types(net) == block * 2 and net[0].in_features == n_in and net[-3].out_features == H
@@ -603,11 +259,49 @@ def test_every_network_has_the_layer_pattern_and_sizes_of_the_authors_runs():
         assert layer_types(net) == block + ["Linear"] and net[-1].out_features == n_out
 
 
+@maths
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_mrn_distance_is_nonnegative_zero_on_diagonal_and_satisfies_triangle_inequality(seed):
+    """d >= 0, d(z, z) = 0 and d(a, c) <= d(a, b) + d(b, c) for random latents and random weights."""
+    critic = make_agent(seed).critic  # latents of 32, 8 metric dimensions and 8 asymmetric heads
+    with torch.no_grad():
+        for p in critic.parameters():  # weights far from the default init, to cover "any weights"
+            p.normal_(0.0, 0.5 + seed)
+        a, b, c = (3.0 * torch.randn(4000, 32) for _ in range(3))
+        a[:1000] = a[:1000].relu()  # encoder latents are non-negative (LayerNorm + ReLU)
+        d_ab, d_bc, d_ac = critic.latent_distance(a, b), critic.latent_distance(b, c), critic.latent_distance(a, c)
+        assert (d_ab >= 0).all() and (d_ac >= 0).all()
+        assert torch.equal(critic.latent_distance(a, a), torch.zeros(len(a)))
+        slack = d_ab + d_bc - d_ac
+        assert (slack >= -1e-5 * (1.0 + d_ac)).all(), f"triangle inequality broken by {-slack.min():.3g}"
+        # The bound is not vacuous: some triples come close to equality (relative slack < 50%).
+        assert (slack / (d_ab + d_bc)).min() < 0.5
+
+
+@maths
+def test_mrn_distance_can_be_asymmetric_and_only_through_its_asymmetric_heads():
+    """d(a, b) != d(b, a) for a concrete pair; the symmetric part phi is symmetric, the gap is h's."""
+    critic = make_agent(0).critic
+    with torch.no_grad():
+        a, b = torch.randn(1, 32).relu(), torch.randn(1, 32).relu()
+        (phi_a, h_a), (phi_b, h_b) = critic.heads(a), critic.heads(b)
+        d_ab, d_ba = critic.latent_distance(a, b).item(), critic.latent_distance(b, a).item()
+        sym = torch.linalg.vector_norm(phi_a - phi_b).item()
+        asym_ab, asym_ba = (h_a - h_b).relu().max().item(), (h_b - h_a).relu().max().item()
+    assert abs(d_ab - d_ba) > 1e-3, (d_ab, d_ba)
+    assert d_ab == pytest.approx(sym + asym_ab, rel=1e-6) and d_ba == pytest.approx(sym + asym_ba, rel=1e-6)
+    assert d_ab - d_ba == pytest.approx(asym_ab - asym_ba, abs=1e-5)
+
+
+# ==================================================================================================
+# Eq. (1): Q(s, a, g) = -d(e1(s, a), e2(s, g)); the one-hop planner objective J = Q(z1, z_sub) + Q(z_sub, z2)
+# ==================================================================================================
+@maths
 @pytest.mark.parametrize("kind", ["mrn", "concat"])
 def test_critic_q_is_minus_the_distance_from_e1_of_state_action_to_e2_of_state_goal(kind):
     """Q(s, a, g) = -d(e1([s, a]), e2([s, g])) with d from Sec. 3.4 (MRN) or Eq. (10) (concat); Q < 0,
     and the direction matters: d(z1, z2) != d(z2, z1) on these nets, so swapped arguments would show."""
-    critic = random_networks(0, critic=kind)[0]
+    critic = make_agent(0, critic=kind).critic
     state, action, goal = torch.randn(64, 6), torch.rand(64, 2) * 2 - 1, torch.randn(64, 3)
     with torch.no_grad():
         q = critic(state, action, goal)
@@ -618,19 +312,34 @@ def test_critic_q_is_minus_the_distance_from_e1_of_state_action_to_e2_of_state_g
     assert (q < 0).all()
 
 
-def test_worker_is_tanh_of_an_mlp_on_state_then_goal():
-    """pi_ll(s, g) = tanh(MLP([s, g])), so actions lie in (-1, 1) in units of the max action."""
-    torch.manual_seed(0)
-    worker = mhrl.Worker(6, 3, 2, [8])
+@maths
+def test_one_hop_planner_objective_is_eq_1_with_its_context_re_estimated_at_the_subgoal():
+    """hops = 1: planner_objective = Q(z1', z_sub) + Q(z_sub, z2), Eq. (1) written out: z2 = e2(s, g),
+    z_sub = pi_hl(z1, z2) planned from z1 = e1(s, pi_ll(s, g)) (Algorithm 2, lines 3-6), and the first
+    term's context z1' = e1(s, pi_ll(s, D(z_sub))) re-estimated with the worker aimed at the decoded
+    subgoal (App. A.2); with a given first context (and z_goal, goal_heads), z_sub is planned from it."""
+    critic, worker, planner, decoder = networks(make_agent(1))
+    state, goal = torch.randn(32, 6), torch.randn(32, 3)
+
+    def e1(action):
+        return critic.e1(torch.cat([state, action], -1))
+
+    def eq_1(z_sub):
+        return -hand_distance(critic, e1(worker(state, decoder(z_sub))), z_sub) - hand_distance(critic, z_sub, z2)
     with torch.no_grad():
-        worker.experts[0][-1].weight.mul_(10.0)  # pre-activations beyond +-1, where tanh differs from a clip
-        state, goal = torch.randn(64, 6), torch.randn(64, 3)
-        pre_activation = worker.experts[0](torch.cat([state, goal], -1))
-        assert (pre_activation.abs() > 1.5).any()
-        torch.testing.assert_close(worker(state, goal), torch.tanh(pre_activation), rtol=0, atol=1e-6)
+        z2 = critic.e2(torch.cat([state, goal], -1))
+        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, 1)
+        torch.testing.assert_close(got, eq_1(planner(e1(worker(state, goal)), z2)), rtol=1e-5, atol=1e-5)
+        context = torch.randn(32, 32).relu()
+        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, 1, None, z_goal=z2,
+                                     first_context=context, goal_heads=critic.heads(z2))
+        torch.testing.assert_close(got, eq_1(planner(context, z2)), rtol=1e-5, atol=1e-5)
 
 
-# --- Losses, by hand ---------------------------------------------------------------------------------
+# ==================================================================================================
+# Eq. (2): L_critic = L_TD + lambda L_Delta; the TD target; the triplets of L_Delta
+# ==================================================================================================
+@maths
 def test_td_target_is_reward_plus_gamma_next_q_clipped_to_the_return_range():
     """y = clip(r + gamma Q', -1/(1-gamma), 0); with gamma = 0.5 the range is [-2, 0]."""
     reward = torch.tensor([-1.0, 0.0, -1.0, 0.0, 0.0, -1.0])
@@ -639,163 +348,74 @@ def test_td_target_is_reward_plus_gamma_next_q_clipped_to_the_return_range():
     torch.testing.assert_close(mhrl.td_target(reward, next_q, 0.5), expected)
 
 
-def test_critic_worker_and_decoder_losses_match_hand_computation():
-    """Eq. (2): MSE + lambda L_Delta; Eq. (3): -mean Q + c mean(a^2); Eq. (4): mean squared error."""
+@maths
+def test_trajectory_regulariser_is_zero_when_q_is_additive_along_the_path():
+    """L_Delta = 0 when q_ij + q_jk == q_ik for every triplet, whatever the spans."""
+    q_ij, q_jk = -torch.tensor([1.0, 2.5, 0.0, 7.0]), -torch.tensor([3.0, 0.5, 4.0, 2.0])
+    span = torch.tensor([2.0, 3.0, 10.0, 48.0])
+    assert mhrl.trajectory_regulariser(q_ij, q_jk, q_ij + q_jk, span).item() == 0.0
+
+
+@maths
+def test_trajectory_regulariser_matches_hand_computation_with_squared_span_denominator():
+    """L_Delta = mean((q_ij + q_jk - q_ik)^2 / (k - i)^2), checked on three triplets by hand."""
+    q_ij, q_jk, q_ik = torch.tensor([-1.0, -2.0, -4.0]), torch.tensor([-3.0, -1.0, -4.0]), torch.tensor([-3.0, -5.0, -5.0])
+    span = torch.tensor([2.0, 5.0, 3.0])
+    # residuals -1, 2, -3 -> 1/4, 4/25, 9/9 -> mean (0.25 + 0.16 + 1) / 3
+    assert mhrl.trajectory_regulariser(q_ij, q_jk, q_ik, span).item() == pytest.approx((0.25 + 0.16 + 1.0) / 3)
+
+
+@maths
+def test_critic_loss_is_the_td_mean_squared_error_plus_lambda_times_the_regulariser():
+    """Eq. (2): L_critic = mean (Q - y)^2 + lambda L_Delta, by hand."""
     q, target = torch.tensor([-1.0, -2.0]), torch.tensor([-1.5, -1.0])
     # ((-1 + 1.5)^2 + (-2 + 1)^2) / 2 = 0.625, plus 0.25 * 2
     assert mhrl.critic_loss(q, target, torch.tensor(2.0), 0.25).item() == pytest.approx(0.625 + 0.5)
-    q_policy, action = torch.tensor([-1.0, -3.0]), torch.tensor([[0.5, -1.0], [0.0, 0.5]])
-    # 2 + 0.3 * (0.25 + 1 + 0 + 0.25) / 4
-    assert mhrl.worker_loss(q_policy, action, 0.3).item() == pytest.approx(2.0 + 0.3 * 0.375)
-    decoded, goal = torch.tensor([[1.0, 2.0], [0.0, 0.0]]), torch.tensor([[0.0, 0.0], [1.0, -1.0]])
-    assert mhrl.decoder_loss(decoded, goal).item() == pytest.approx((1 + 4 + 1 + 1) / 4)
 
 
+@maths
 def test_lambda_is_one_for_the_hierarchy_and_zero_for_the_flat_baseline_unless_given():
     """The paper sets lambda = 1 for "Hierarchy + Regularization"; the flat MRN baseline has none; --reg wins."""
     assert mhrl.Settings(agent="hier").lam == 1.0 and mhrl.Settings(agent="flat").lam == 0.0
     assert mhrl.Settings(agent="hier", reg=0.25).lam == 0.25 and mhrl.Settings(agent="hier", reg=0.0).lam == 0.0
 
 
-# --- Normaliser ------------------------------------------------------------------------------------
-def test_normaliser_clips_raw_inputs_floors_the_std_and_clips_normalised_outputs():
-    """Statistics of raw values clipped to +-200, accumulated over batches; std floored at 0.01; the
-    output is clip((clip(x, +-200) - mean) / std, +-5). Checked by hand on three columns."""
-    norm = mhrl.Normaliser(3, std_floor=0.01, clip_raw=200.0, clip_normalised=5.0)
-    norm.update(np.array([[1.0, 5.0, 300.0]]))
-    norm.update(np.array([[3.0, 5.0, -300.0]]))  # two batches: running sums, not the last batch only
-    # column 0: mean 2, std 1; column 1: constant, std 0 -> floor 0.01; column 2: clipped to +-200, std 200
-    torch.testing.assert_close(norm.mean, torch.tensor([2.0, 5.0, 0.0]))
-    torch.testing.assert_close(norm.std, torch.tensor([1.0, 0.01, 200.0]))
-    out = norm(np.array([[4.0, 5.02, 1000.0], [12.0, 4.9, -50.0], [-1.0, 5.0, 0.0]], np.float32))
-    expected = torch.tensor([[2.0, 2.0, 1.0],  # 1000 is clipped to 200 before normalising
-                             [5.0, -5.0, -0.25],  # 10 and -10 are clipped to +-5 after
-                             [-3.0, 0.0, 0.0]])
-    torch.testing.assert_close(out, expected, rtol=1e-4, atol=1e-4)
+@maths
+def test_triplets_are_ordered_time_steps_of_one_episode_with_its_achieved_goals():
+    """i < j < k <= T - 1 in one episode, span = k - i, goals = achieved goals at j and k of that episode."""
+    n, T = 7, 50
+    episodes = coded_episodes(n, T, 4, 2, 2, spacing=1.0)
+    triplets = mhrl.sample_triplets(episodes, n, 20000, np.random.default_rng(0))
+    e, i, j, k = triplets["episode"], triplets["i"], triplets["j"], triplets["k"]
+    assert ((0 <= i) & (i < j) & (j < k) & (k <= T - 1)).all()
+    np.testing.assert_array_equal(triplets["span"], (k - i).astype(np.float32))
+    assert set(np.unique(k - i)) == set(range(2, T))  # every span in {2, ..., T-1}
+    # Every episode; for a span L every start i in [0, T - L) and every j - i in 1..L-1 is drawn.
+    assert set(np.unique(e)) == set(range(n))
+    assert set(np.unique(i[k - i == 40])) == set(range(T - 40))
+    assert set(np.unique(j[k - i == 5] - i[k - i == 5])) == {1, 2, 3, 4}
+    np.testing.assert_array_equal(triplets["goal_j"], np.stack([e, j], 1).astype(np.float32))
+    np.testing.assert_array_equal(triplets["goal_k"], np.stack([e, k], 1).astype(np.float32))
+    np.testing.assert_array_equal(triplets["state_i"][:, :2], np.stack([e, i], 1))
+    np.testing.assert_array_equal(triplets["state_j"][:, :2], np.stack([e, j], 1))
+    np.testing.assert_allclose(triplets["action_i"] * 1000, np.stack([e, i], 1), atol=1e-3)
+    np.testing.assert_allclose(triplets["action_j"] * 1000, np.stack([e, j], 1), atol=1e-3)
 
 
-def test_normaliser_statistics_come_from_her_relabelled_samples_of_the_stored_episodes():
-    """update_normalisers fits the goal normaliser on HER goals (relabelled with probability
-    relabel_prob = 0.8) and the state normaliser on the transitions' states s_t, t in 0..T-1."""
-    info = env_info(4, 2, 2, horizon=10)
-    agent = mhrl.Agent(tiny_settings(relabel_prob=0.8), info)
-    n, T = 400, 10
-    episodes = coded_episodes(n, T, 4, 2, 2, spacing=0.0)  # achieved goals (e, 0), states (e, t)
-    episodes["goal"][:] = 10.0  # desired goal 10 everywhere, achieved goal 0 in coordinate 1
-    agent.update_normalisers(episodes, np.random.default_rng(0), lambda achieved, goal: -np.ones(len(goal)))
-    # Goal coordinate 1 is 0 when relabelled, 10 when not: mean 10 * (1 - 0.8) = 2, std 10 * 0.4 = 4.
-    assert abs(agent.goal_norm.mean[1].item() - 2.0) < 0.3
-    assert abs(agent.goal_norm.std[1].item() - 4.0) < 0.3
-    # State coordinate 1 is t, uniform in 0..9: mean 4.5 (4.5 +- 0.05 here; s_{t+1} would give 5.5).
-    assert abs(agent.state_norm.mean[1].item() - 4.5) < 0.25
-
-
-# --- Eq. (8) and Algorithm 3 -------------------------------------------------------------------------
-@pytest.mark.parametrize("hops", [1, 2, 3])
-def test_planner_objective_is_eq_8_leg_by_leg(hops):
-    """planner_objective = sum_i Q(z_w^(i), z_w^(i-1)) + Q(z1', z_w^(N)), each hop's context aimed at
-    the previous waypoint (the final goal for the first), z1' aimed at the decoded last waypoint;
-    with a given first context, the first hop uses it."""
-    critic, worker, planner, decoder = random_networks(1)
-    state, goal = torch.randn(32, 6), torch.randn(32, 3)
-    with torch.no_grad():
-        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, hops)
-        torch.testing.assert_close(got, hand_eq_8(critic, worker, planner, decoder, state, goal, None, hops),
-                                   rtol=1e-5, atol=1e-5)
-        context = torch.randn(32, 32).relu()
-        z_goal = critic.encode_goal(state, goal)
-        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, hops, None, z_goal=z_goal,
-                                     first_context=context, goal_heads=critic.heads(z_goal))
-        torch.testing.assert_close(got, hand_eq_8(critic, worker, planner, decoder, state, goal, None, hops, context),
-                                   rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.parametrize("worker", ["small", "quadrants"])
-def test_two_hop_action_selection_is_algorithm_3_written_out(worker):
-    """Agent.act with N = 2 and no noise returns Algorithm 3's action, line by line: the first hop's
-    worker is aimed at the final goal (tutorial Sec. 8 item 1), the second hop's at the decoded first
-    waypoint, and the action at the decoded second waypoint, unclamped even beyond +-5 (Sec. 8 item 2)."""
-    info = env_info(6, 3, 2, has_quadrants=True)
-    agent = prepared_agent(1, info, hops=2, worker=worker)
-    with torch.no_grad():
-        agent.decoder.net[-1].weight.mul_(20.0)  # decoded goals beyond +-5 on some rows
-    rng = np.random.default_rng(1)
-    raw_state, raw_goal = rng.normal(0.5, 2.0, (200, 6)), rng.normal(-0.3, 0.7, (200, 3))
-    critic, pi_ll, pi_hl, decoder = agent.critic, agent.worker, agent.planner, agent.decoder
-    quadrant = quadrants_of(agent, raw_state)
-    with torch.no_grad():
-        s_t, g_final = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
-        z_w0 = critic.e2(torch.cat([s_t, g_final], -1))  # line 4
-        a_est = pi_ll(s_t, g_final, quadrant)  # hop 1, line 7
-        z_w1 = pi_hl(critic.e1(torch.cat([s_t, a_est], -1)), z_w0)  # lines 8-9
-        g_w1 = decoder(z_w1)  # hop 2, line 6
-        a_est = pi_ll(s_t, g_w1, quadrant)  # line 7
-        z_w2 = pi_hl(critic.e1(torch.cat([s_t, a_est], -1)), z_w1)  # lines 8-9
-        g_subgoal = decoder(z_w2)  # line 12
-        assert (g_subgoal.abs() > 5).any(1).float().mean() > 0.1
-        a_t = pi_ll(s_t, g_subgoal, quadrant)  # line 13
-    np.testing.assert_allclose(agent.act(raw_state, raw_goal), a_t.numpy(), rtol=0, atol=1e-6)
-    agent.hierarchical = False  # the flat baseline acts with pi_ll(s, g)
-    np.testing.assert_allclose(agent.act(raw_state, raw_goal), pi_ll(s_t, g_final, quadrant).detach().numpy(),
-                               rtol=0, atol=1e-6)
-
-
-# --- Exploration -----------------------------------------------------------------------------------
-def constant_action_agent(action, **overrides):
-    """A flat agent whose worker outputs the given action in every state."""
-    agent = mhrl.Agent(tiny_settings(agent="flat", **overrides), env_info(6, 3, len(action)))
-    with torch.no_grad():
-        agent.worker.experts[0][-1].weight.zero_()
-        agent.worker.experts[0][-1].bias.copy_(torch.atanh(torch.tensor(action)))
-    return agent
-
-
-def test_collection_noise_is_gaussian_of_scale_action_noise_clipped_to_the_unit_box():
-    """With random_action_prob = 0: a + action_noise * N(0, 1), clipped to [-1, 1]. Worker output 0
-    shows the scale and the shape, 0.9 and -0.9 show both clip ends (P(N > 0.5) = 0.3085)."""
-    agent = constant_action_agent([0.0, 0.9, -0.9], action_noise=0.2, random_action_prob=0.0)
-    states, goals = np.zeros((20000, 6), np.float32), np.zeros((20000, 3), np.float32)
-    np.testing.assert_allclose(agent.act(states, goals), np.tile([0.0, 0.9, -0.9], (20000, 1)), atol=1e-6)
-    action = agent.act(states, goals, np.random.default_rng(0))
-    noise = action[:, 0]
-    assert abs(noise.mean()) < 0.01 and abs(noise.std() - 0.2) < 0.006
-    assert abs((np.abs(noise) < 0.2).mean() - 0.6827) < 0.015  # Gaussian, not uniform (0.577 there)
-    assert action.max() == 1.0 and action.min() == -1.0
-    assert abs((action[:, 1] == 1.0).mean() - 0.3085) < 0.015
-    assert abs((action[:, 2] == -1.0).mean() - 0.3085) < 0.015
-    inside = action[:, 1] < 1.0
-    assert abs(action[inside, 1].mean() - (0.9 - 0.2 * 0.5092)) < 0.01  # E[0.9 + 0.2 N | N < 0.5]
-
-
-def test_random_actions_replace_whole_actions_with_probability_random_action_prob_uniformly():
-    """With action_noise = 0: each action is replaced, all coordinates at once, with probability
-    random_action_prob = 0.3, by one uniform on [-1, 1]^A."""
-    agent = constant_action_agent([0.9, -0.9, 0.0], action_noise=0.0, random_action_prob=0.3)
-    states, goals = np.zeros((20000, 6), np.float32), np.zeros((20000, 3), np.float32)
-    action = agent.act(states, goals, np.random.default_rng(0))
-    replaced = np.abs(action - np.array([0.9, -0.9, 0.0])) > 1e-6
-    np.testing.assert_array_equal(replaced.all(1), replaced.any(1))
-    assert abs(replaced[:, 0].mean() - 0.3) < 0.015
-    uniform = action[replaced[:, 0]]
-    assert abs(uniform.mean()) < 0.02 and abs(uniform.std() - (1 / 3) ** 0.5) < 0.01
-    assert uniform.min() < -0.99 and uniform.max() > 0.99
-    assert abs((uniform < 0).mean() - 0.5) < 0.02
-
-
-# --- One Agent.update against its equations -----------------------------------------------------------
 # (agent, worker, lambda, target scale): scale 1 puts some target values below the clip at -5, scale
 # 0.05 (the target critic's distances shrunk 20 times) puts them all in (-1, 0), near the clip's top.
 CRITIC_CASES = [("hier", "small", 0.37, 1.0), ("hier", "quadrants", 0.37, 1.0), ("flat", "small", 0.0, 1.0),
                 ("hier", "small", 0.37, 0.05)]
 
 
+@maths
 @pytest.mark.parametrize("agent_kind, worker, lam, target_scale", CRITIC_CASES)
 def test_critic_step_descends_eq_2_with_target_nets_clipped_targets_and_lambda(agent_kind, worker, lam, target_scale):
     """The critic's gradient is that of mean (Q - y)^2 + lambda L_Delta, written out: y = clip(r + gamma
     Q_target(s', pi_target(s', g), g), -1/(1-gamma), 0) with both target nets; L_Delta = mean (Q(s_i, a_i,
     g_j) + Q(s_j, a_j, g_k) - clip(Q_target(s_i, a_i, g_k)))^2 / span^2, g_j, g_k the triplet's achieved goals."""
     info = env_info(has_quadrants=True)
-    agent = prepared_agent(0, info, agent=agent_kind, worker=worker, reg=lam)
+    agent = make_agent(0, info, fitted=True, distinct_targets=True, agent=agent_kind, worker=worker, reg=lam)
     with torch.no_grad():  # scaling the last layers of phi and h scales every target distance
         for layer in (agent.critic_target.phi[-1], agent.critic_target.h[-1]):
             layer.weight.mul_(target_scale)
@@ -831,11 +451,108 @@ def test_critic_step_descends_eq_2_with_target_nets_clipped_targets_and_lambda(a
     assert_gradient_of(expected, twin.critic, grads, "critic")
 
 
+# ==================================================================================================
+# Eq. (3): the worker pi_ll and its loss L_ll = -E Q(s, pi_ll(s, g), g), on HER goals
+# ==================================================================================================
+@maths
+def test_worker_is_tanh_of_an_mlp_on_state_then_goal():
+    """pi_ll(s, g) = tanh(MLP([s, g])), so actions lie in (-1, 1) in units of the max action."""
+    worker = make_agent(0).worker  # the small worker: one hidden layer of 8
+    with torch.no_grad():
+        worker.experts[0][-1].weight.mul_(10.0)  # pre-activations beyond +-1, where tanh differs from a clip
+        state, goal = torch.randn(64, 6), torch.randn(64, 3)
+        pre_activation = worker.experts[0](torch.cat([state, goal], -1))
+        assert (pre_activation.abs() > 1.5).any()
+        torch.testing.assert_close(worker(state, goal), torch.tanh(pre_activation), rtol=0, atol=1e-6)
+
+
+@maths
+def test_worker_loss_is_minus_the_mean_q_plus_the_action_penalty():
+    """Eq. (3) with the authors' penalty: L_ll = -mean Q + c mean(a^2) over rows and action coordinates."""
+    q_policy, action = torch.tensor([-1.0, -3.0]), torch.tensor([[0.5, -1.0], [0.0, 0.5]])
+    # 2 + 0.3 * (0.25 + 1 + 0 + 0.25) / 4
+    assert mhrl.worker_loss(q_policy, action, 0.3).item() == pytest.approx(2.0 + 0.3 * 0.375)
+
+
+@maths
+@pytest.mark.parametrize("env_id, shift", [("FetchPush-v4", 0.0), ("PointMaze_Medium_Diverse_GR-v3", -1.0)])
+def test_her_relabels_with_later_achieved_goals_of_the_same_episode_and_env_rewards(env_id, shift):
+    """HER goals come from t' in t+1..T of the same episode, with probability ~relabel_prob, and the
+    reward is the env's compute_reward of (achieved goal at t+1, goal), shifted to {-1, 0}."""
+    trainer = mhrl.Trainer(tiny_settings(env=env_id))  # for its env's info and reward_fn
+    info = trainer.info
+    spacing = 0.03 if env_id.startswith("Fetch") else 0.3  # success radius 0.05 / 0.45: t+1 and t+2 succeed
+    n, T = 6, 12
+    episodes = coded_episodes(n, T, info.state_dim, info.goal_dim, info.action_dim, spacing)
+    rng = np.random.default_rng(0)
+    batch = mhrl.sample_her_transitions(episodes, n, 20000, rng, 0.8, trainer.reward_fn)
+    episode, t, goal = batch["episode"], batch["t"], batch["goal"]
+    # Transitions are (s_t, a_t, s_{t+1}) of one episode.
+    np.testing.assert_array_equal(batch["state"][:, :2], np.stack([episode, t], 1))
+    np.testing.assert_array_equal(batch["next_state"][:, :2], np.stack([episode, t + 1], 1))
+    np.testing.assert_allclose(batch["action"][:, :2] * 1000, np.stack([episode, t], 1), atol=1e-3)
+    # Every stored episode and every time step t in 0..T-1 is drawn.
+    assert set(np.unique(episode)) == set(range(n)) and set(np.unique(t)) == set(range(T))
+    relabelled = goal[:, 1] > -50
+    assert abs(relabelled.mean() - 0.8) < 0.03
+    # Relabelled goals: an achieved goal of the same episode, from a later step t' in t+1..T.
+    np.testing.assert_array_equal(goal[:, 0], episode)
+    future_t = np.rint(goal[relabelled, 1] / spacing).astype(int)
+    np.testing.assert_allclose(goal[relabelled, 1], spacing * future_t, atol=1e-5)
+    t_relabelled = t[relabelled]
+    assert (future_t >= t_relabelled + 1).all() and (future_t <= T).all()
+    assert (future_t == T).any() and (future_t == t_relabelled + 1).any()  # both ends are drawn
+    for step in range(T):  # and from every t, every t' in t+1..T (T included, not only from t = T-1)
+        assert set(np.unique(future_t[t_relabelled == step])) == set(range(step + 1, T + 1)), f"t = {step}"
+    np.testing.assert_array_equal(goal[relabelled, 2:], 0.0)
+    # The others keep the episode's own goal at t.
+    np.testing.assert_array_equal(goal[~relabelled, 1], -100.0 - t[~relabelled])
+    # Rewards: the real env's compute_reward, shifted so that success is 0 and failure -1.
+    env = mhrl.import_gymnasium().make(env_id)
+    next_achieved = episodes["achieved_goal"][episode, t + 1]
+    expected = np.asarray(env.unwrapped.compute_reward(next_achieved, goal, None), np.float64) + shift
+    np.testing.assert_array_equal(batch["reward"], expected.astype(np.float32))
+    assert set(np.unique(batch["reward"])) == {-1.0, 0.0}
+    # Relabelling with the very next achieved goal (t' = t + 1) is a success by construction.
+    assert (batch["reward"][relabelled][future_t == t_relabelled + 1] == 0).all()
+    env.close()
+    trainer.close()
+
+
+@maths
+@pytest.mark.parametrize("agent_kind, worker", [("hier", "small"), ("hier", "quadrants"), ("flat", "small")])
+def test_worker_step_descends_eq_3_on_her_goals_plus_the_action_penalty(agent_kind, worker):
+    """The worker's gradient is that of -mean Q(s, pi_ll(s, g), g) + 0.3 mean pi_ll(s, g)^2 on the
+    minibatch's HER goals, with the critic as updated just before."""
+    info = env_info(has_quadrants=True)
+    agent = make_agent(0, info, fitted=True, distinct_targets=True, agent=agent_kind, worker=worker,
+                       reg=0.37 if agent_kind == "hier" else 0.0)
+    batch, triplets = synthetic_batch(info, 16, 3)
+    steps = recorded_update(agent, batch, triplets if agent_kind == "hier" else None)
+    twin, loss, grads, _ = steps["worker"]
+    state, _, goal, _, _ = inputs_of(twin, batch)
+    policy_action = twin.worker(state, goal, quadrants_of(twin, batch["state"]))
+    expected = -hand_q(twin.critic, state, policy_action, goal).mean() + 0.3 * (policy_action ** 2).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    assert_gradient_of(expected, twin.worker, grads, "worker")
+
+
+# ==================================================================================================
+# Eq. (4): the decoder, L_D = E || g - D(e2(s, g)) ||^2 with e2 frozen
+# ==================================================================================================
+@maths
+def test_decoder_loss_is_the_squared_error_averaged_over_rows_and_goal_coordinates():
+    """Eq. (4): L_D = mean (D(z) - g)^2, by hand (the mean over goal coordinates, not their sum)."""
+    decoded, goal = torch.tensor([[1.0, 2.0], [0.0, 0.0]]), torch.tensor([[0.0, 0.0], [1.0, -1.0]])
+    assert mhrl.decoder_loss(decoded, goal).item() == pytest.approx((1 + 4 + 1 + 1) / 4)
+
+
+@maths
 def test_decoder_step_regresses_the_normalised_goal_from_detached_e2():
     """The decoder's gradient is that of mean (D(e2(s, g)) - g)^2 with g normalised and e2 (of the critic
     as updated just before) detached; its loss sends no gradient into the critic."""
     info = env_info()
-    agent = prepared_agent(0, info)
+    agent = make_agent(0, info, fitted=True, distinct_targets=True)
     batch, triplets = synthetic_batch(info, 16, 1)
     steps = recorded_update(agent, batch, triplets)
     twin, loss, grads, critic_grads = steps["decoder"]
@@ -849,13 +566,37 @@ def test_decoder_step_regresses_the_normalised_goal_from_detached_e2():
         assert torch.equal(before, after)
 
 
+# ==================================================================================================
+# Eq. (8): the N-hop objective J = Q(z1, z_w^(N)) + sum_i Q(z_w^(i), z_w^(i-1)), and the planner step
+# ==================================================================================================
+@maths
+@pytest.mark.parametrize("hops", [2, 3])  # hops = 1 is Eq. (1), tested written out in its own section
+def test_planner_objective_is_eq_8_leg_by_leg(hops):
+    """planner_objective = sum_i Q(z_w^(i), z_w^(i-1)) + Q(z1', z_w^(N)), each hop's context aimed at
+    the previous waypoint (the final goal for the first), z1' aimed at the decoded last waypoint;
+    with a given first context, the first hop uses it."""
+    critic, worker, planner, decoder = networks(make_agent(1))
+    state, goal = torch.randn(32, 6), torch.randn(32, 3)
+    with torch.no_grad():
+        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, hops)
+        torch.testing.assert_close(got, hand_eq_8(critic, worker, planner, decoder, state, goal, None, hops),
+                                   rtol=1e-5, atol=1e-5)
+        context = torch.randn(32, 32).relu()
+        z_goal = critic.encode_goal(state, goal)
+        got = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, hops, None, z_goal=z_goal,
+                                     first_context=context, goal_heads=critic.heads(z_goal))
+        torch.testing.assert_close(got, hand_eq_8(critic, worker, planner, decoder, state, goal, None, hops, context),
+                                   rtol=1e-5, atol=1e-5)
+
+
+@maths
 @pytest.mark.parametrize("hops", [1, 2, 3])
 def test_planner_step_ascends_eq_8_through_the_frozen_worker_and_decoder(hops):
     """The planner's loss is -mean J with J of Eq. (8) (hand_eq_8) on the critic and decoder as updated
     just before and the worker before its own update, the first context e1(s, pi_ll(s, g)); its gradient
     reaches the planner through the later contexts' worker and decoder."""
     info = env_info()
-    agent = prepared_agent(0, info, hops=hops)
+    agent = make_agent(0, info, fitted=True, distinct_targets=True, hops=hops)
     batch, triplets = synthetic_batch(info, 16, 2)
     steps = recorded_update(agent, batch, triplets)
     twin, loss, grads, _ = steps["planner"]
@@ -865,27 +606,188 @@ def test_planner_step_ascends_eq_8_through_the_frozen_worker_and_decoder(hops):
     assert_gradient_of(expected, twin.planner, grads, "planner")
 
 
-@pytest.mark.parametrize("agent_kind, worker", [("hier", "small"), ("hier", "quadrants"), ("flat", "small")])
-def test_worker_step_descends_eq_3_on_her_goals_plus_the_action_penalty(agent_kind, worker):
-    """The worker's gradient is that of -mean Q(s, pi_ll(s, g), g) + 0.3 mean pi_ll(s, g)^2 on the
-    minibatch's HER goals, with the critic as updated just before."""
+# ==================================================================================================
+# Eq. (9): Q(z_i, z_j) + Q(z_j, z_k) <= Q(z_i, z_k), so J <= Q(z1, z_g); the bound_gap diagnostic
+# ==================================================================================================
+@maths
+@pytest.mark.parametrize("hops", [1, 2, 4])
+def test_n_hop_objective_never_exceeds_direct_q(hops):
+    """planner_objective <= Q(z1_final, z_w^(0)) for random nets, before and after training the planner."""
+    for seed in range(3):
+        critic, worker, planner, decoder = networks(make_agent(seed))
+        state, goal = torch.randn(512, 6), torch.randn(512, 3)
+        first_context = critic.encode_state_action(state, worker(state, goal)).detach()
+        optimiser = torch.optim.Adam(planner.parameters(), lr=1e-2)
+        for step in range(31):
+            with mhrl.frozen(critic, worker, decoder):
+                objective = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, hops, None,
+                                                   first_context=first_context)
+            if step % 10 == 0:  # the bound holds whatever the planner outputs, trained or not
+                with torch.no_grad():
+                    bound = direct_value(critic, worker, planner, decoder, state, goal, hops,
+                                         first_context=first_context)
+                excess = objective.detach() - bound
+                assert (excess <= 1e-5 * (1.0 + bound.abs())).all(), f"seed {seed}, step {step}: {excess.max()}"
+            optimiser.zero_grad()
+            (-objective.mean()).backward()
+            optimiser.step()
+
+
+@maths
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_planner_diagnostics_bound_gap_is_eq_9s_gap_and_subgoal_distances_are_in_goal_units(seed):
+    """bound_gap is Q(z1^(N), z_g) - J with the z1^(N) of J itself (Eq. 8), written out here, and so
+    >= 0 on every state for an MRN critic, also when decoded subgoals leave the normaliser's +-5
+    (computing Q(z1, z_g) with a clamped subgoal, as mhrl once did, gave a different z1 and a
+    negative gap). The subgoal distances are those of the unclamped subgoal, un-normalised."""
+    info = env_info()
+    agent = make_agent(seed, info, agent="hier", hops=2)
+    rng = np.random.default_rng(seed)
+    n, T = 3, info.horizon
+    episodes = [{"state": rng.standard_normal((n, T + 1, 6)).astype(np.float32),
+                 "achieved_goal": rng.standard_normal((n, T + 1, 3)).astype(np.float32),
+                 "goal": np.repeat(rng.standard_normal((n, 1, 3)), T, 1).astype(np.float32),
+                 "action": np.zeros((n, T, 2), np.float32)}]
+    agent.goal_norm.mean, agent.goal_norm.std = torch.tensor([1.0, -2.0, 0.5]), torch.tensor([2.0, 0.5, 1.0])
+    with torch.no_grad():
+        agent.decoder.net[-1].weight.mul_(200.0)  # decoded goals far beyond +-5
+    states = torch.from_numpy(episodes[0]["state"][:, :-1].reshape(-1, 6))
+    goals = episodes[0]["goal"].reshape(-1, 3)
+    critic, worker, planner, decoder = agent.critic, agent.worker, agent.planner, agent.decoder
+    with torch.no_grad():
+        state, goal = agent.state_norm(states), agent.goal_norm(goals)
+        J = hand_eq_8(critic, worker, planner, decoder, state, goal, None, 2)
+        z_g = critic.e2(torch.cat([state, goal], -1))  # z_w^(0)
+        z_w1 = planner(critic.e1(torch.cat([state, worker(state, goal)], -1)), z_g)
+        z_w2 = planner(critic.e1(torch.cat([state, worker(state, decoder(z_w1))], -1)), z_w1)
+        subgoal = decoder(z_w2)  # D(z_w^(N)), N = 2
+        assert (subgoal.abs() > agent.s.clip_normalised).any(-1).float().mean() > 0.5
+        gap = -hand_distance(critic, critic.e1(torch.cat([state, worker(state, subgoal)], -1)), z_g) - J
+    assert float(gap.min()) >= -1e-5  # Eq. (9) applied N times, for any MRN weights
+    diagnostics = mhrl.planner_diagnostics(agent, episodes)
+    assert diagnostics["bound_gap"] == pytest.approx(float(gap.mean()), rel=1e-4, abs=1e-5)
+    raw_subgoal = (subgoal * agent.goal_norm.std + agent.goal_norm.mean).numpy()
+    achieved = episodes[0]["achieved_goal"][:, :-1].reshape(-1, 3)
+    assert diagnostics["subgoal_to_goal"] == pytest.approx(np.linalg.norm(raw_subgoal - goals, axis=-1).mean(),
+                                                           rel=1e-5)
+    assert diagnostics["subgoal_to_achieved"] == pytest.approx(
+        np.linalg.norm(raw_subgoal - achieved, axis=-1).mean(), rel=1e-5)
+
+
+# ==================================================================================================
+# Eq. (10): the concat critic of the ablation (App. F) does not bound J
+# ==================================================================================================
+def adversarial_excess(critic_kind: str) -> float:
+    """max over a batch of J - Q_direct after choosing the critic's distance weights to maximise it."""
+    critic, worker, planner, decoder = networks(make_agent(0, critic=critic_kind))
+    state, goal = torch.randn(256, 6), torch.randn(256, 3)
+    heads = critic.f if critic_kind == "concat" else torch.nn.ModuleList([critic.phi, critic.h])
+    optimiser = torch.optim.Adam(heads.parameters(), lr=1e-2)
+    for step in range(101):
+        excess = (mhrl.planner_objective(critic, worker, planner, decoder, state, goal, 2)
+                  - direct_value(critic, worker, planner, decoder, state, goal, 2))
+        if step == 100:
+            return excess.max().item()
+        optimiser.zero_grad()
+        (-excess.mean()).backward()
+        optimiser.step()
+
+
+@maths
+def test_concat_critic_does_not_bound_the_n_hop_objective_but_mrn_does():
+    """Weights chosen to push J above the direct Q succeed for the Eq. (10) critic, never for MRN."""
+    assert adversarial_excess("concat") > 0.1
+    assert adversarial_excess("mrn") <= 1e-4
+
+
+# ==================================================================================================
+# Algorithm 1: the order of the four steps, the freezes, Polyak targets, Adam, the normalisers and
+# the collection noise
+# ==================================================================================================
+@maths
+@pytest.mark.parametrize("agent, worker", [("hier", "small"), ("hier", "quadrants"), ("flat", "capable")])
+def test_each_update_step_changes_only_its_own_network_and_its_backward_reaches_no_other(monkeypatch, agent, worker):
+    """In Agent.update the critic step moves only the critic, the decoder step only the decoder, the
+    planner step only the planner, the worker step only the worker; targets move only in update_targets.
+    And each step's loss leaves gradients on its own network only: the freezes of Algorithm 1 (critic,
+    worker and decoder for the planner, lines 11-13; e2 for the decoder, lines 14-16; the critic for
+    the worker) keep the others out of its backward pass, though no optimiser would step on them."""
     info = env_info(has_quadrants=True)
-    agent = prepared_agent(0, info, agent=agent_kind, worker=worker, reg=0.37 if agent_kind == "hier" else 0.0)
-    batch, triplets = synthetic_batch(info, 16, 3)
-    steps = recorded_update(agent, batch, triplets if agent_kind == "hier" else None)
-    twin, loss, grads, _ = steps["worker"]
-    state, _, goal, _, _ = inputs_of(twin, batch)
-    policy_action = twin.worker(state, goal, quadrants_of(twin, batch["state"]))
-    expected = -hand_q(twin.critic, state, policy_action, goal).mean() + 0.3 * (policy_action ** 2).mean()
-    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
-    assert_gradient_of(expected, twin.worker, grads, "worker")
+    hier = agent == "hier"
+    a = make_agent(0, info, agent=agent, worker=worker)
+    names = ["critic", "worker", "planner", "decoder", "critic_target", "worker_target"]
+    record = []
+    original_step = a._step
+
+    def gradients(module):
+        return [None if p.grad is None else p.grad.clone() for p in module.parameters()]
+
+    def same(grads, module):
+        return all((g is None and p.grad is None) or (g is not None and p.grad is not None and torch.equal(g, p.grad))
+                   for g, p in zip(grads, module.parameters()))
+
+    def watched_step(name, loss):
+        before = {n: snapshot(getattr(a, n)) for n in names}
+        grads_before = {n: gradients(getattr(a, n)) for n in names}
+        original_step(name, loss)
+        changed = {n for n in names if not unchanged(getattr(a, n), before[n])}
+        reached = {n for n in names if not same(grads_before[n], getattr(a, n))}
+        record.append((name, changed, reached))
+
+    monkeypatch.setattr(a, "_step", watched_step)
+    for seed in range(3):
+        batch, triplets = synthetic_batch(info, 64, seed)
+        a.update(batch, triplets if hier else None)
+    expected_order = ["critic", "decoder", "planner", "worker"] if hier else ["critic", "worker"]
+    assert [name for name, _, _ in record] == expected_order * 3
+    for name, changed, reached in record:
+        assert changed == {name}, f"the {name} step changed {sorted(changed)}"
+        assert reached == {name}, f"the {name} step's loss left gradients on {sorted(reached)}"
+    before = {n: snapshot(getattr(a, n)) for n in names}
+    a.update_targets()
+    changed = {n for n in names if not unchanged(getattr(a, n), before[n])}
+    assert changed == {"critic_target", "worker_target"}
 
 
+@maths
+def test_planner_step_under_freeze_moves_only_the_planner():
+    """Backward + Adam step of Eq. (8) under frozen(critic, worker, decoder) leaves them bit-identical."""
+    critic, worker, planner, decoder = networks(make_agent(0))
+    state, goal = torch.randn(64, 6), torch.randn(64, 3)
+    before = {m: snapshot(m) for m in (critic, worker, planner, decoder)}
+    optimiser = torch.optim.Adam(planner.parameters(), lr=1e-3)
+    with mhrl.frozen(critic, worker, decoder):
+        objective = mhrl.planner_objective(critic, worker, planner, decoder, state, goal, 2)
+    (-objective.mean()).backward()
+    optimiser.step()
+    for m in (critic, worker, decoder):
+        assert unchanged(m, before[m]) and all(p.grad is None for p in m.parameters())
+        assert all(p.requires_grad for p in m.parameters())  # the freeze was only temporary
+    assert all(p.grad is not None for p in planner.parameters())
+    assert not unchanged(planner, before[planner])
+
+
+@maths
+def test_target_update_is_polyak_with_rho_on_the_target():
+    """update_targets sets theta' <- rho theta' + (1 - rho) theta for critic and worker."""
+    agent = make_agent(rho=0.9)
+    with torch.no_grad():
+        for p in list(agent.critic.parameters()) + list(agent.worker.parameters()):
+            p.add_(1.0)
+    pairs = [(agent.critic, agent.critic_target), (agent.worker, agent.worker_target)]
+    expected = [[0.9 * t + 0.1 * p for p, t in zip(net.parameters(), target.parameters())] for net, target in pairs]
+    agent.update_targets()
+    for (_, target), wanted in zip(pairs, expected):
+        for t, w in zip(target.parameters(), wanted):
+            torch.testing.assert_close(t, w, rtol=0, atol=1e-6)
+
+
+@maths
 def test_each_network_takes_one_adam_step_of_rate_lr_on_its_own_gradient():
     """A first Adam step moves each parameter by lr * g / (|g| + 1e-8): the four optimisers are Adam
     with the settings' learning rate, each stepping on the gradient its loss left."""
     info = env_info()
-    agent = prepared_agent(0, info, lr=3e-3)
+    agent = make_agent(0, info, fitted=True, distinct_targets=True, lr=3e-3)
     batch, triplets = synthetic_batch(info, 16, 4)
     steps = recorded_update(agent, batch, triplets)
     assert sorted(steps) == ["critic", "decoder", "planner", "worker"]
@@ -895,9 +797,281 @@ def test_each_network_takes_one_adam_step_of_rate_lr_on_its_own_gradient():
             torch.testing.assert_close(after, expected, rtol=0, atol=1e-6, msg=lambda m, name=name: f"{name}: {m}")
 
 
-# --------------------------------------------------------------------------------------------------
-# 9. End to end through main(): log, checkpoint, --eval, --resume, seeding
-# --------------------------------------------------------------------------------------------------
+@maths
+def test_normaliser_clips_raw_inputs_floors_the_std_and_clips_normalised_outputs():
+    """Statistics of raw values clipped to +-200, accumulated over batches; std floored at 0.01; the
+    output is clip((clip(x, +-200) - mean) / std, +-5). Checked by hand on three columns."""
+    norm = mhrl.Normaliser(3, std_floor=0.01, clip_raw=200.0, clip_normalised=5.0)
+    norm.update(np.array([[1.0, 5.0, 300.0]]))
+    norm.update(np.array([[3.0, 5.0, -300.0]]))  # two batches: running sums, not the last batch only
+    # column 0: mean 2, std 1; column 1: constant, std 0 -> floor 0.01; column 2: clipped to +-200, std 200
+    torch.testing.assert_close(norm.mean, torch.tensor([2.0, 5.0, 0.0]))
+    torch.testing.assert_close(norm.std, torch.tensor([1.0, 0.01, 200.0]))
+    out = norm(np.array([[4.0, 5.02, 1000.0], [12.0, 4.9, -50.0], [-1.0, 5.0, 0.0]], np.float32))
+    expected = torch.tensor([[2.0, 2.0, 1.0],  # 1000 is clipped to 200 before normalising
+                             [5.0, -5.0, -0.25],  # 10 and -10 are clipped to +-5 after
+                             [-3.0, 0.0, 0.0]])
+    torch.testing.assert_close(out, expected, rtol=1e-4, atol=1e-4)
+
+
+@maths
+def test_normaliser_statistics_come_from_her_relabelled_samples_of_the_stored_episodes():
+    """update_normalisers fits the goal normaliser on HER goals (relabelled with probability
+    relabel_prob = 0.8) and the state normaliser on the transitions' states s_t, t in 0..T-1."""
+    info = env_info(4, 2, 2, horizon=10)
+    agent = make_agent(info=info, relabel_prob=0.8)
+    n, T = 400, 10
+    episodes = coded_episodes(n, T, 4, 2, 2, spacing=0.0)  # achieved goals (e, 0), states (e, t)
+    episodes["goal"][:] = 10.0  # desired goal 10 everywhere, achieved goal 0 in coordinate 1
+    agent.update_normalisers(episodes, np.random.default_rng(0), lambda achieved, goal: -np.ones(len(goal)))
+    # Goal coordinate 1 is 0 when relabelled, 10 when not: mean 10 * (1 - 0.8) = 2, std 10 * 0.4 = 4.
+    assert abs(agent.goal_norm.mean[1].item() - 2.0) < 0.3
+    assert abs(agent.goal_norm.std[1].item() - 4.0) < 0.3
+    # State coordinate 1 is t, uniform in 0..9: mean 4.5 (4.5 +- 0.05 here; s_{t+1} would give 5.5).
+    assert abs(agent.state_norm.mean[1].item() - 4.5) < 0.25
+
+
+def acting_constantly(agent, action):
+    """The agent, its worker changed to output the given action in every state (a zero last layer)."""
+    with torch.no_grad():
+        agent.worker.experts[0][-1].weight.zero_()
+        agent.worker.experts[0][-1].bias.copy_(torch.atanh(torch.tensor(action)))
+    return agent
+
+
+@maths
+def test_collection_noise_is_gaussian_of_scale_action_noise_clipped_to_the_unit_box():
+    """With random_action_prob = 0: a + action_noise * N(0, 1), clipped to [-1, 1]. Worker output 0
+    shows the scale and the shape, 0.9 and -0.9 show both clip ends (P(N > 0.5) = 0.3085)."""
+    agent = acting_constantly(make_agent(info=env_info(6, 3, 3), agent="flat", action_noise=0.2,
+                                         random_action_prob=0.0), [0.0, 0.9, -0.9])
+    states, goals = np.zeros((20000, 6), np.float32), np.zeros((20000, 3), np.float32)
+    np.testing.assert_allclose(agent.act(states, goals), np.tile([0.0, 0.9, -0.9], (20000, 1)), atol=1e-6)
+    action = agent.act(states, goals, np.random.default_rng(0))
+    noise = action[:, 0]
+    assert abs(noise.mean()) < 0.01 and abs(noise.std() - 0.2) < 0.006
+    assert abs((np.abs(noise) < 0.2).mean() - 0.6827) < 0.015  # Gaussian, not uniform (0.577 there)
+    assert action.max() == 1.0 and action.min() == -1.0
+    assert abs((action[:, 1] == 1.0).mean() - 0.3085) < 0.015
+    assert abs((action[:, 2] == -1.0).mean() - 0.3085) < 0.015
+    inside = action[:, 1] < 1.0
+    assert abs(action[inside, 1].mean() - (0.9 - 0.2 * 0.5092)) < 0.01  # E[0.9 + 0.2 N | N < 0.5]
+
+
+@maths
+def test_random_actions_replace_whole_actions_with_probability_random_action_prob_uniformly():
+    """With action_noise = 0: each action is replaced, all coordinates at once, with probability
+    random_action_prob = 0.3, by one uniform on [-1, 1]^A."""
+    agent = acting_constantly(make_agent(info=env_info(6, 3, 3), agent="flat", action_noise=0.0,
+                                         random_action_prob=0.3), [0.9, -0.9, 0.0])
+    states, goals = np.zeros((20000, 6), np.float32), np.zeros((20000, 3), np.float32)
+    action = agent.act(states, goals, np.random.default_rng(0))
+    replaced = np.abs(action - np.array([0.9, -0.9, 0.0])) > 1e-6
+    np.testing.assert_array_equal(replaced.all(1), replaced.any(1))
+    assert abs(replaced[:, 0].mean() - 0.3) < 0.015
+    uniform = action[replaced[:, 0]]
+    assert abs(uniform.mean()) < 0.02 and abs(uniform.std() - (1 / 3) ** 0.5) < 0.01
+    assert uniform.min() < -0.99 and uniform.max() > 0.99
+    assert abs((uniform < 0).mean() - 0.5) < 0.02
+
+
+# ==================================================================================================
+# Algorithms 2 and 3: acting (Algorithm 2 is Algorithm 3 with N = 1)
+# ==================================================================================================
+@maths
+def test_one_hop_action_selection_is_algorithm_2():
+    """Agent.act with hops = 1 and no noise returns Algorithm 2's action, written out line by line.
+
+    The decoder is scaled up so that decoded subgoals leave the normaliser's +-5 on many rows: the
+    worker gets them as they are (tutorial Sec. 8 item 2), and a clamp would fail the test."""
+    info = env_info(6, 3, 2)
+    agent = make_agent(0, info, agent="hier", hops=1)
+    rng = np.random.default_rng(0)
+    agent.state_norm.update(rng.normal(2.0, 3.0, (100, 6)))
+    agent.goal_norm.update(rng.normal(-1.0, 0.5, (100, 3)))
+    with torch.no_grad():
+        agent.decoder.net[-1].weight.mul_(40.0)
+    raw_state, raw_goal = rng.normal(2.0, 3.0, (200, 6)), rng.normal(-1.0, 0.5, (200, 3))
+    critic, worker, planner, decoder = agent.critic, agent.worker, agent.planner, agent.decoder
+    with torch.no_grad():
+        s_t, g_final = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
+        z_goal = critic.e2(torch.cat([s_t, g_final], -1))  # line 3
+        a_est = worker(s_t, g_final)  # line 4
+        z1 = critic.e1(torch.cat([s_t, a_est], -1))  # line 5
+        z_sub = planner(z1, z_goal)  # line 6
+        g_sub = decoder(z_sub)  # line 7
+        assert (g_sub.abs() > agent.s.clip_normalised).any(dim=1).float().mean() > 0.1
+        a_t = worker(s_t, g_sub)  # line 8
+    np.testing.assert_allclose(agent.act(raw_state, raw_goal), a_t.numpy(), rtol=0, atol=1e-6)
+
+
+@maths
+@pytest.mark.parametrize("worker", ["small", "quadrants"])
+def test_two_hop_action_selection_is_algorithm_3_written_out(worker):
+    """Agent.act with N = 2 and no noise returns Algorithm 3's action, line by line: the first hop's
+    worker is aimed at the final goal (tutorial Sec. 8 item 1), the second hop's at the decoded first
+    waypoint, and the action at the decoded second waypoint, unclamped even beyond +-5 (Sec. 8 item 2)."""
+    info = env_info(6, 3, 2, has_quadrants=True)
+    agent = make_agent(1, info, fitted=True, distinct_targets=True, hops=2, worker=worker)
+    with torch.no_grad():
+        agent.decoder.net[-1].weight.mul_(20.0)  # decoded goals beyond +-5 on some rows
+    rng = np.random.default_rng(1)
+    raw_state, raw_goal = rng.normal(0.5, 2.0, (200, 6)), rng.normal(-0.3, 0.7, (200, 3))
+    critic, pi_ll, pi_hl, decoder = agent.critic, agent.worker, agent.planner, agent.decoder
+    quadrant = quadrants_of(agent, raw_state)
+    with torch.no_grad():
+        s_t, g_final = agent.state_norm(raw_state), agent.goal_norm(raw_goal)
+        z_w0 = critic.e2(torch.cat([s_t, g_final], -1))  # line 4
+        a_est = pi_ll(s_t, g_final, quadrant)  # hop 1, line 7
+        z_w1 = pi_hl(critic.e1(torch.cat([s_t, a_est], -1)), z_w0)  # lines 8-9
+        g_w1 = decoder(z_w1)  # hop 2, line 6
+        a_est = pi_ll(s_t, g_w1, quadrant)  # line 7
+        z_w2 = pi_hl(critic.e1(torch.cat([s_t, a_est], -1)), z_w1)  # lines 8-9
+        g_subgoal = decoder(z_w2)  # line 12
+        assert (g_subgoal.abs() > 5).any(1).float().mean() > 0.1
+        a_t = pi_ll(s_t, g_subgoal, quadrant)  # line 13
+    np.testing.assert_allclose(agent.act(raw_state, raw_goal), a_t.numpy(), rtol=0, atol=1e-6)
+    agent.hierarchical = False  # the flat baseline acts with pi_ll(s, g)
+    np.testing.assert_allclose(agent.act(raw_state, raw_goal), pi_ll(s_t, g_final, quadrant).detach().numpy(),
+                               rtol=0, atol=1e-6)
+
+
+@maths
+def test_acting_flat_makes_a_hierarchical_agent_act_as_the_flat_baseline():
+    info = env_info()
+    agent = make_agent(0, info, agent="hier")
+    rng = np.random.default_rng(0)
+    state, goal = rng.standard_normal((5, 6)).astype(np.float32), rng.standard_normal((5, 3)).astype(np.float32)
+    planned = agent.act(state, goal)
+    with mhrl.acting_flat(agent):
+        flat = agent.act(state, goal)
+    assert agent.hierarchical
+    with torch.no_grad():
+        direct = agent.worker(agent.state_norm(state), agent.goal_norm(goal)).numpy()
+    assert np.array_equal(flat, direct) and not np.allclose(planned, direct)
+
+
+# ==================================================================================================
+# The quadrant ensemble (Sec. 5.4): four small workers, each row to the expert of its raw (x, y)
+# ==================================================================================================
+@maths
+def test_quadrant_of_numbers_the_four_sign_patterns_of_x_and_y():
+    """quadrant_of gives 0..3 by the signs of (x, y) and ignores the other state entries."""
+    states = np.array([[-1.0, -2.0, 9, 9], [1.0, -2.0, -9, 9], [-1.0, 2.0, 9, -9], [1.0, 2.0, -9, -9],
+                       [0.0, 0.0, 0, 0]])
+    np.testing.assert_array_equal(mhrl.quadrant_of(states), [0, 1, 2, 3, 3])
+
+
+@maths
+def test_quadrant_worker_routes_each_row_to_its_quadrants_expert_only():
+    """Worker(experts=4): a row's action is tanh(expert[q](row)), and its loss reaches expert q only."""
+    worker = make_agent(0, env_info(4, 2, 2, has_quadrants=True), worker="quadrants").worker  # 4 x [8]
+    raw = torch.randn(40, 4)
+    state, goal = raw, torch.randn(40, 2)
+    quadrant = torch.from_numpy(mhrl.quadrant_of(raw.numpy()))
+    assert set(quadrant.tolist()) == {0, 1, 2, 3}
+    action = worker(state, goal, quadrant)
+    x = torch.cat([state, goal], -1)
+    for row in range(40):
+        expected = torch.tanh(worker.experts[int(quadrant[row])](x[row:row + 1]))[0]
+        torch.testing.assert_close(action[row], expected, rtol=0, atol=1e-6)
+    for row in range(8):
+        worker.zero_grad(set_to_none=True)
+        worker(state, goal, quadrant)[row].sum().backward()
+        for q, expert in enumerate(worker.experts):
+            reached = any(p.grad is not None and p.grad.abs().sum() > 0 for p in expert.parameters())
+            assert reached == (q == int(quadrant[row])), f"row {row} (quadrant {quadrant[row]}) reached expert {q}"
+
+
+@maths
+def test_agent_routes_by_the_raw_position_not_the_normalised_one():
+    """Agent.act picks the expert from the raw (x, y) sign even when normalisation flips the sign."""
+    a = make_agent(0, env_info(4, 2, 2, has_quadrants=True), agent="flat", worker="quadrants", reg=None)
+    a.state_norm.update(np.array([[5.0, 5.0, 0, 0], [7.0, 7.0, 1, 1]]))  # mean x, y = 6: signs flip
+    raw_state = np.array([[1.0, 2.0, 0.3, 0.1], [-1.0, 3.0, 0.0, 0.2], [2.0, -1.0, 0.5, 0.5]], np.float32)
+    raw_goal = np.zeros((3, 2), np.float32)
+    action = a.act(raw_state, raw_goal)
+    x = torch.cat([a.state_norm(raw_state), a.goal_norm(raw_goal)], -1)
+    for row, q in enumerate(mhrl.quadrant_of(raw_state)):
+        expected = torch.tanh(a.worker.experts[q](x[row:row + 1]))[0].detach().numpy()
+        np.testing.assert_allclose(action[row], expected, atol=1e-6)
+
+
+@maths
+def test_td_target_takes_the_next_action_from_the_next_states_quadrant(monkeypatch):
+    """In Agent.update the target worker acts on s' with the quadrant of s' (raw), the worker on s with s's."""
+    info = env_info(4, 2, 2, has_quadrants=True)
+    agent = make_agent(0, info, agent="hier", worker="quadrants")
+    batch, triplets = synthetic_batch(info, 64, 0)
+    batch["next_state"][:, :2] = -batch["state"][:, :2]  # every transition changes quadrant
+    calls = {"worker": [], "worker_target": []}
+    for name in calls:
+        module = getattr(agent, name)
+        def record(module, args, kwargs, name=name):
+            calls[name].append((args[2] if len(args) > 2 else kwargs["quadrant"]).clone())
+        module.register_forward_pre_hook(record, with_kwargs=True)
+    agent.update(batch, triplets)
+    np.testing.assert_array_equal(calls["worker_target"][0].numpy(), mhrl.quadrant_of(batch["next_state"]))
+    for quadrant in calls["worker"]:  # Eq. (3) and every context of Eq. (8) are at s
+        np.testing.assert_array_equal(quadrant.numpy(), mhrl.quadrant_of(batch["state"]))
+
+
+@maths
+@pytest.mark.parametrize("env_id", ["FetchPush-v4", "PointMaze_Medium_Diverse_GR-v3"])
+def test_four_small_workers_have_fewer_parameters_than_one_capable_worker(env_id):
+    """With the default sizes (8 vs 3 x 256), the quadrant ensemble is far smaller than the capable worker."""
+    _, info = mhrl.probe_env(env_id)
+    def count(worker):  # worker sizes are the Settings defaults; hidden only shrinks the critic here
+        agent = make_agent(info=info, settings=mhrl.Settings(worker=worker, hidden=8))
+        return sum(p.numel() for p in agent.worker.parameters())
+
+    small, quadrants, capable = count("small"), count("quadrants"), count("capable")
+    assert quadrants == 4 * small
+    assert quadrants < capable / 10, (quadrants, capable)
+
+
+# ##################################################################################################
+# PART II. THE PLUMBING: runs, files, interrupts, precision, presets, command line, bad input.
+# ##################################################################################################
+# The one schedule of the runs through main() (the other is LEARNING_RUN, at the end): two cycles, each
+# of two episodes and three updates of 16, so that the log's update count (cycles x updates) tells
+# cycles from updates. On FetchPush (50-step episodes) an epoch takes about a second in this process.
+# TINY_PRESET is the same schedule as a --preset. The precision is auto (bf16 where the CPU has AMX),
+# except for the runs that a fresh process resumes or repeats, which give --precision fp32: under
+# bf16 a resumed run's planner diagnostics (bound_gap, subgoal_to_*) were seen to differ from an
+# uninterrupted run's in the third digit.
+TINY_SCHEDULE = {"cycles": 2, "episodes": 2, "updates": 3, "batch_size": 16, "eval_episodes": 2}
+TINY = [*(arg for key, value in TINY_SCHEDULE.items() for arg in ("--" + key.replace("_", "-"), str(value))),
+        "--hidden", "16", "--threads", "1"]
+TINY_PRESET = {"PointMaze": {**TINY_SCHEDULE, "vector": "sync"}}
+CYCLES, EPISODES, UPDATES, BATCH = (TINY_SCHEDULE[k] for k in ("cycles", "episodes", "updates", "batch_size"))
+
+
+TIMING_COLUMNS = {"collect_seconds", "update_seconds", "eval_seconds", "epoch_seconds", "wall_seconds"}
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def run_main(capsys, args):
+    """mhrl.main in-process: (return code, stdout, stderr)."""
+    rc = mhrl.main(args)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def one_error_line(err: str) -> str:
+    """The single line of stderr (asserting it is one line, no traceback)."""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+# ==================================================================================================
+# Runs through main(): log, checkpoint, --eval, --resume, seeding
+# ==================================================================================================
 REQUIRED_COLUMNS = ["epoch", "env_steps", "updates", "success_rate", "critic_loss", "worker_loss", "planner_loss",
                     "decoder_loss", "collect_seconds", "update_seconds", "eval_seconds", "wall_seconds"]
 
@@ -916,8 +1090,8 @@ def test_main_logs_checkpoints_evaluates_and_resumes_exactly(tmp_path, capsys, e
     rows = read_csv(tmp_path / "whole.csv")
     assert set(REQUIRED_COLUMNS) <= set(rows[0])
     assert [int(r["epoch"]) for r in rows] == [1, 2]
-    assert [int(r["env_steps"]) for r in rows] == [2 * 2 * horizon, 2 * 2 * 2 * horizon]  # cycles x episodes x T
-    assert [int(r["updates"]) for r in rows] == [6, 12]
+    assert [int(r["env_steps"]) for r in rows] == [CYCLES * EPISODES * horizon, 2 * CYCLES * EPISODES * horizon]
+    assert [int(r["updates"]) for r in rows] == [CYCLES * UPDATES, 2 * CYCLES * UPDATES]
     assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in rows)
     assert all(np.isfinite(float(r[c])) for r in rows for c in REQUIRED_COLUMNS)
     state = torch.load(tmp_path / "whole.pt", weights_only=True)
@@ -943,20 +1117,35 @@ def test_main_logs_checkpoints_evaluates_and_resumes_exactly(tmp_path, capsys, e
     assert read_csv(tmp_path / "other_seed.csv")[0]["critic_loss"] != rows[0]["critic_loss"]
 
 
-# The smallest real run: FetchPush (50-step episodes), one cycle of two episodes and one update of 8
-# (about a second in this process, four in a fresh one). fp32: under bf16 a resumed run's planner
-# diagnostics (bound_gap, subgoal_to_*) were seen to differ from an uninterrupted run's in the third digit.
-MINI = ["--env", "FetchPush-v4", "--cycles", "1", "--episodes", "2", "--updates", "1", "--batch-size", "8",
-        "--eval-episodes", "2", "--hidden", "16", "--threads", "1", "--precision", "fp32"]
-
-
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
-    """(checkpoint, log) of a finished one-epoch run, for tests that read them or copy them."""
+    """(checkpoint, log) of a finished one-epoch FetchPush run, for tests that read them or copy them."""
     folder = tmp_path_factory.mktemp("finished_run")
     checkpoint, log = folder / "run.pt", folder / "run.csv"
-    assert mhrl.main([*MINI, "--vector", "sync", "--epochs", "1", "--log", str(log), "--save", str(checkpoint)]) == 0
+    assert mhrl.main(["--env", "FetchPush-v4", *TINY, "--precision", "fp32", "--vector", "sync", "--epochs", "1",
+                      "--log", str(log), "--save", str(checkpoint)]) == 0
     return checkpoint, log
+
+
+def test_the_log_has_the_planners_diagnostics_for_hier_and_leaves_them_empty_for_flat(tmp_path, capsys):
+    for agent in ["hier", "flat"]:
+        log = tmp_path / f"{agent}.csv"
+        rc, _, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--agent", agent, "--epochs", "1",
+                                     *TINY, "--log", str(log)])
+        assert rc == 0
+        row = read_csv(log)[0]
+        diagnostics = ["success_rate_flat_acting", "bound_gap", "subgoal_to_goal", "subgoal_to_achieved"]
+        if agent == "hier":
+            assert all(row[k] not in ("", "nan") for k in diagnostics)
+            assert float(row["bound_gap"]) >= -1e-5
+            assert 0 <= float(row["success_rate_flat_acting"]) <= 1
+        else:
+            assert all(row[k] == "" for k in diagnostics)
+        # The penalty part of worker_loss, for both agents: weight * mean((a / max_action)^2) lies in
+        # [0, weight] (tanh actions), and the rest of worker_loss, mean(-Q) = a mean MRN distance, is >= 0.
+        penalty = float(row["action_penalty"])
+        assert 0 <= penalty <= mhrl.Settings().action_penalty
+        assert penalty <= float(row["worker_loss"]) + 1e-6
 
 
 def test_a_flag_on_the_command_line_counts_as_given_even_at_its_default_value(tmp_path, capsys, monkeypatch,
@@ -991,17 +1180,6 @@ def test_a_flag_on_the_command_line_counts_as_given_even_at_its_default_value(tm
     assert rc == 0 and asked["envs"] == 20, err
 
 
-def test_a_reader_that_stops_reading_ends_the_run_quietly_with_exit_code_141(tmp_path):
-    """`python mhrl.py ... | head -1`: no BrokenPipeError traceback, the exit status of SIGPIPE."""
-    run = subprocess.Popen([sys.executable, os.path.join(HERE, "mhrl.py"), "--env", "PointMaze_Medium_Diverse_GR-v3",
-                            *TINY, "--epochs", "200", "--cycles", "1", "--eval-episodes", "1"],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
-    assert run.stdout.readline().startswith(b"mhrl: PointMaze")
-    run.stdout.close()  # as head does after its line
-    _, err = run.communicate(timeout=300)
-    assert run.returncode == 141 and err == b"", err.decode()
-
-
 def test_eval_refuses_a_flag_that_conflicts_with_the_checkpoint_and_takes_one_that_repeats_it(capsys, finished_run):
     checkpoint, _ = finished_run  # a FetchPush run with --hidden 16
     rc, _, err = run_main(capsys, ["--eval", str(checkpoint), "--hidden", "32", "--threads", "1"])
@@ -1013,133 +1191,70 @@ def test_eval_refuses_a_flag_that_conflicts_with_the_checkpoint_and_takes_one_th
     assert rc == 0 and "FetchPush-v4 hier agent, small worker, epoch 1: success rate" in out, err
 
 
-# --------------------------------------------------------------------------------------------------
-# 10. Bad input: one line on stderr, exit code 2
-# --------------------------------------------------------------------------------------------------
-def write_plain_dict(path):
-    torch.save({"weights": torch.zeros(3)}, path)
+def test_closing_a_trainer_closes_every_env_it_made_the_probe_env_too():
+    """Trainer.close closes the env probe_env built (kept for its compute_reward) as well as the
+    vector env; before, the probe env was left open."""
+    trainer = mhrl.Trainer(tiny_settings(env="FetchPush-v4", episodes=2, eval_episodes=2, vector="sync"))
+    trainer.open_envs()
+    closed = []
+    for name in ("env", "envs"):
+        env = getattr(trainer, name)
+        env.close = lambda real=env.close, name=name: closed.append(name) or real()
+    trainer.close()
+    assert sorted(closed) == ["env", "envs"]
 
 
-def write_text(path):
-    path.write_text("not a checkpoint\n")
+# ==================================================================================================
+# A run's files are its own
+# ==================================================================================================
+def test_a_fresh_run_refuses_a_log_or_checkpoint_that_exists_unless_told_to_overwrite(tmp_path, capsys,
+                                                                                      finished_run):
+    """A fresh run given an existing --log or --save stops before training with one line naming the
+    file and --overwrite, and leaves the file as it was; with --overwrite the log holds the new run's
+    rows only (not two runs mixed) and the checkpoint is the new run's."""
+    checkpoint, log = finished_run
+    old_log, old_checkpoint = tmp_path / "old.csv", tmp_path / "old.pt"
+    shutil.copy(log, old_log)
+    shutil.copy(checkpoint, old_checkpoint)
+    before = {path: path.read_bytes() for path in (old_log, old_checkpoint)}
+    def run(*extra):
+        return run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--precision", "fp32", "--vector", "sync",
+                                 "--epochs", "1", "--seed", "1", *extra])
+    for args, taken in [(["--log", str(old_log)], "old.csv"), (["--save", str(old_checkpoint)], "old.pt"),
+                        (["--log", str(old_log), "--save", str(tmp_path / "new.pt")], "old.csv")]:
+        rc, _, err = run(*args)
+        line = one_error_line(err)
+        assert rc == 2 and taken in line and "--overwrite" in line, err
+    assert {path: path.read_bytes() for path in before} == before
+    assert sorted(os.listdir(tmp_path)) == ["old.csv", "old.pt"]
+
+    rc, _, err = run("--log", str(old_log), "--save", str(old_checkpoint), "--overwrite")
+    assert rc == 0, err
+    rows = read_csv(old_log)
+    assert [r["epoch"] for r in rows] == ["1"] and rows[0]["critic_loss"] != read_csv(log)[0]["critic_loss"]
+    assert torch.load(old_checkpoint, weights_only=True)["settings"]["seed"] == 1
 
 
-BAD_INPUTS = [
-    (["--env", "NoSuchEnv-v0"], None, "unknown env"),
-    (["--env", "CartPole-v1"], None, "not goal-conditioned"),
-    (["--hops", "0"], None, "--hops"),
-    (["--hops", "two"], None, "--hops"),
-    (["--batch-size", "0"], None, "--batch-size"),
-    (["--reg", "-1"], None, "--reg"),
-    (["--eval", "{tmp}/missing.pt"], None, "does not exist"),
-    (["--resume", "{tmp}/missing.pt"], None, "does not exist"),
-    (["--eval", "{tmp}/plain.pt"], write_plain_dict, "not an mhrl checkpoint"),
-    (["--eval", "{tmp}/text.pt"], write_text, "cannot read checkpoint"),
-    (["--resume", "{tmp}/text.pt"], write_text, "cannot read checkpoint"),
-    (["--env", "FetchPush-v4", "--worker", "quadrants"], None, "quadrants"),
-]
-FLOAT_FLAGS = ["--" + f.name.replace("_", "-") for f in dataclasses.fields(mhrl.Settings) if "float" in str(f.type)]
-BAD_INPUTS += [([flag, value], None, flag) for flag in FLOAT_FLAGS for value in ["nan", "inf"]]
+def test_resuming_a_copy_of_a_checkpoint_never_writes_the_original_runs_files(tmp_path, capsys):
+    """A run saves a.pt and logs a.csv; a copy of a.pt taken after epoch 1 is resumed once the run has
+    gone on to epoch 2. The copy does not take a.csv unless given --log (one line says so), and with
+    --log new/copy.csv (in a folder that does not exist yet) it saves to itself and leaves a.pt and
+    a.csv byte for byte as they were; its rows are those of the original run."""
+    a_pt, a_csv, copy_pt, copy_csv = (tmp_path / name for name in ["a.pt", "a.csv", "copy.pt", "new/copy.csv"])
+    rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--precision", "fp32", "--vector", "sync",
+                                   "--epochs", "1", "--save", str(a_pt), "--log", str(a_csv)])
+    assert rc == 0, err
+    shutil.copy(a_pt, copy_pt)
+    assert run_main(capsys, ["--resume", str(a_pt), "--epochs", "2"])[0] == 0
+    original = {path: path.read_bytes() for path in (a_pt, a_csv)}
 
-
-@pytest.mark.parametrize("args, prepare, message", BAD_INPUTS, ids=[" ".join(a) for a, _, _ in BAD_INPUTS])
-def test_bad_input_gives_one_line_error_and_exit_code_2(tmp_path, capsys, args, prepare, message):
-    """Wrong input ends with 'mhrl.py: error: ...' on one line, exit code 2, no traceback."""
-    if prepare is not None:
-        prepare(tmp_path / os.path.basename(args[-1]))
-    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
-    rc, out, err = run_main(capsys, [*TINY, "--epochs", "1", *args])  # args last: they win
-    assert rc == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("mhrl.py: error: "), err
-    assert message in lines[0] and "Traceback" not in err
-
-
-def test_nan_loss_stops_the_run_with_a_message_and_keeps_the_finished_epochs(tmp_path, capsys, monkeypatch):
-    """A loss that turns NaN in epoch 2 ends the run with exit code 1 and a one-line message; the log
-    keeps epoch 1's row and the checkpoint stays at epoch 1."""
-    real, calls = mhrl.trajectory_regulariser, []
-
-    def regulariser_that_diverges(*args):
-        calls.append(1)
-        value = real(*args)
-        return value * float("nan") if len(calls) > 6 else value  # 2 cycles x 3 updates = epoch 1
-
-    monkeypatch.setattr(mhrl, "trajectory_regulariser", regulariser_that_diverges)
-    log, checkpoint = tmp_path / "log.csv", tmp_path / "run.pt"
-    rc, out, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--epochs", "3", "--log", str(log),
-                                     "--save", str(checkpoint)])
-    assert rc == 1
-    assert "diverged" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    assert [int(r["epoch"]) for r in read_csv(log)] == [1]
-    assert torch.load(checkpoint, weights_only=True)["training"]["epoch"] == 1
-
-
-def test_mujoco_3_12_gives_one_line_error_for_fetch(capsys, monkeypatch):
-    """With mujoco >= 3.12 (which breaks gymnasium-robotics 1.4.2's Fetch envs) FetchPush fails cleanly."""
-    import mujoco
-    monkeypatch.setattr(mujoco, "__version__", "3.12.0")
-    rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--epochs", "1"])
-    lines = err.strip().splitlines()
-    assert rc == 2 and len(lines) == 1 and "mujoco 3.12.0" in lines[0] and "mujoco<3.12" in lines[0], err
-
-
-def one_error_line(err: str) -> str:
-    """The single line of stderr (asserting it is one line, no traceback)."""
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    return lines[0]
-
-
-def change(*keys, to=None, drop=False, shrink=False):
-    """A function that changes state[keys[0]][keys[1]]...: deletes it, sets it, or cuts a tensor to one row."""
-    def apply(state):
-        for key in keys[:-1]:
-            state = state[key]
-        if drop:
-            del state[keys[-1]]
-        elif shrink:
-            state[keys[-1]] = state[keys[-1]][:1]
-        else:
-            state[keys[-1]] = to
-    return apply
-
-
-def first_critic_weight(state):
-    return next(iter(state["agent"]["networks"]["critic"]))
-
-
-DAMAGED_CHECKPOINTS = [  # (flag, change, words the message must hold)
-    ("--eval", change("agent", "networks", "critic", drop=True), "critic"),
-    ("--resume", change("agent", "networks", "critic", drop=True), "critic"),
-    ("--eval", change("training", drop=True), "training"),
-    ("--resume", change("training", "buffer", drop=True), "buffer"),
-    ("--resume", change("training", "epoch", to="one"), "epoch"),
-    ("--eval", change("agent", "normalisers", "state", "sum", to=torch.zeros(3, dtype=torch.float64)), "sum"),
-    ("--resume", change("training", "buffer", "data", "state", to=torch.zeros(2, 51, 3)), "state"),
-    ("--eval", lambda s: change("agent", "networks", "critic", first_critic_weight(s), shrink=True)(s), "critic"),
-    ("--resume", lambda s: change("agent", "networks", "critic", first_critic_weight(s), shrink=True)(s), "critic"),
-    ("--eval", change("settings", "hops", to=0), "--hops"),
-    ("--resume", change("settings", "lr", to=float("nan")), "--lr"),
-    ("--resume", change("settings", "agent", to="deep"), "agent"),
-    ("--eval", change("settings", "hidden", to="wide"), "hidden"),
-]
-
-
-@pytest.mark.parametrize("flag, damage, message", DAMAGED_CHECKPOINTS,
-                         ids=[f"{flag}-{i}-{message}" for i, (flag, _, message) in enumerate(DAMAGED_CHECKPOINTS)])
-def test_a_damaged_checkpoint_gives_one_line_error_and_exit_code_2(tmp_path, capsys, finished_run, flag, damage,
-                                                                   message):
-    """A file in the checkpoint format with a part missing, a tensor of the wrong shape, or settings
-    the command line would refuse, is refused with one line naming the file and the part."""
-    state = torch.load(finished_run[0], weights_only=True)
-    damage(state)
-    torch.save(state, tmp_path / "damaged.pt")
-    more = ["--epochs", "2", "--log", str(tmp_path / "damaged.csv")] if flag == "--resume" else []
-    rc, _, err = run_main(capsys, [flag, str(tmp_path / "damaged.pt"), "--threads", "1", *more])
-    line = one_error_line(err)
-    assert rc == 2 and line.startswith("mhrl.py: error: ") and "damaged.pt" in line and message in line, err
-    assert not (tmp_path / "damaged.csv").exists()
+    rc, _, err = run_main(capsys, ["--resume", str(copy_pt), "--epochs", "2"])
+    assert rc == 2 and "--log" in one_error_line(err), err
+    rc, _, err = run_main(capsys, ["--resume", str(copy_pt), "--epochs", "2", "--log", str(copy_csv)])
+    assert rc == 0, err
+    assert {path: path.read_bytes() for path in original} == original
+    assert torch.load(copy_pt, weights_only=True)["training"]["epoch"] == 2
+    assert numbers(read_csv(copy_csv)) == numbers(read_csv(a_csv))
 
 
 UNWRITABLE = [  # (flag, the path given, relative to tmp_path unless absolute)
@@ -1154,7 +1269,8 @@ def test_an_unwritable_log_or_checkpoint_is_refused_before_any_env_is_built(tmp_
     (tmp_path / "folder").mkdir()
     (tmp_path / "a_file").write_text("a file\n")
     monkeypatch.setattr(mhrl, "probe_env", lambda env_id: pytest.fail("an env was built before the paths were checked"))
-    rc, _, err = run_main(capsys, [*MINI, "--epochs", "1", flag, str(tmp_path / path)])
+    rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--precision", "fp32", "--epochs", "1",
+                                   flag, str(tmp_path / path)])
     line = one_error_line(err)
     assert rc == 2 and flag in line and path in line, err
     assert sorted(os.listdir(tmp_path)) == ["a_file", "folder"] and not os.listdir(tmp_path / "folder")
@@ -1180,8 +1296,8 @@ def test_a_failed_save_keeps_the_previous_checkpoint_and_leaves_no_temporary_fil
 
     monkeypatch.setattr(torch, "save", save_until_the_disk_is_full)
     log, checkpoint = tmp_path / "log.csv", tmp_path / "run.pt"
-    rc, _, err = run_main(capsys, [*MINI, "--vector", "sync", "--epochs", "3", "--log", str(log),
-                                   "--save", str(checkpoint)])
+    rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--precision", "fp32", "--vector", "sync",
+                                   "--epochs", "3", "--log", str(log), "--save", str(checkpoint)])
     line = one_error_line(err)
     assert rc == 1 and "run.pt" in line and "intact" in line, err
     assert torch.load(checkpoint, weights_only=True)["training"]["epoch"] == 1
@@ -1189,88 +1305,9 @@ def test_a_failed_save_keeps_the_previous_checkpoint_and_leaves_no_temporary_fil
     assert sorted(os.listdir(tmp_path)) == ["log.csv", "run.pt"]
 
 
-def test_a_shard_process_that_dies_is_named_in_a_one_line_error():
-    """When a ShardedVectorEnv process dies (here: SIGKILL), the next step raises RunFailed, one line
-    naming the process and how it ended (not an EOFError traceback, not a hang); close() still works."""
-    envs = mhrl.ShardedVectorEnv("FetchPush-v4", 2, 2)
-    try:
-        envs.reset(seed=[1, 2])
-        victim = envs.processes[1]
-        os.kill(victim.pid, signal.SIGKILL)
-        victim.join(5)
-        with pytest.raises(mhrl.RunFailed) as failure:
-            envs.step(np.zeros((2, 4), np.float32))
-        message = str(failure.value)
-        assert str(victim.pid) in message and "SIGKILL" in message and "\n" not in message, message
-    finally:
-        envs.close()
-    assert not any(process.is_alive() for process in envs.processes)
-
-
-# --------------------------------------------------------------------------------------------------
-# 10b. A run's files are its own; interrupts are clean
-# --------------------------------------------------------------------------------------------------
-def test_a_fresh_run_refuses_a_log_or_checkpoint_that_exists_unless_told_to_overwrite(tmp_path, capsys,
-                                                                                      finished_run):
-    """A fresh run given an existing --log or --save stops before training with one line naming the
-    file and --overwrite, and leaves the file as it was; with --overwrite the log holds the new run's
-    rows only (not two runs mixed) and the checkpoint is the new run's."""
-    checkpoint, log = finished_run
-    old_log, old_checkpoint = tmp_path / "old.csv", tmp_path / "old.pt"
-    shutil.copy(log, old_log)
-    shutil.copy(checkpoint, old_checkpoint)
-    before = {path: path.read_bytes() for path in (old_log, old_checkpoint)}
-    def run(*extra):
-        return run_main(capsys, [*MINI, "--vector", "sync", "--epochs", "1", "--seed", "1", *extra])
-    for args, taken in [(["--log", str(old_log)], "old.csv"), (["--save", str(old_checkpoint)], "old.pt"),
-                        (["--log", str(old_log), "--save", str(tmp_path / "new.pt")], "old.csv")]:
-        rc, _, err = run(*args)
-        line = one_error_line(err)
-        assert rc == 2 and taken in line and "--overwrite" in line, err
-    assert {path: path.read_bytes() for path in before} == before
-    assert sorted(os.listdir(tmp_path)) == ["old.csv", "old.pt"]
-
-    rc, _, err = run("--log", str(old_log), "--save", str(old_checkpoint), "--overwrite")
-    assert rc == 0, err
-    rows = read_csv(old_log)
-    assert [r["epoch"] for r in rows] == ["1"] and rows[0]["critic_loss"] != read_csv(log)[0]["critic_loss"]
-    assert torch.load(old_checkpoint, weights_only=True)["settings"]["seed"] == 1
-
-
-def test_resuming_a_copy_of_a_checkpoint_never_writes_the_original_runs_files(tmp_path, capsys):
-    """A run saves a.pt and logs a.csv; a copy of a.pt taken after epoch 1 is resumed once the run has
-    gone on to epoch 2. The copy does not take a.csv unless given --log (one line says so), and with
-    --log new/copy.csv (in a folder that does not exist yet) it saves to itself and leaves a.pt and
-    a.csv byte for byte as they were; its rows are those of the original run."""
-    a_pt, a_csv, copy_pt, copy_csv = (tmp_path / name for name in ["a.pt", "a.csv", "copy.pt", "new/copy.csv"])
-    rc, _, err = run_main(capsys, [*MINI, "--vector", "sync", "--epochs", "1", "--save", str(a_pt), "--log", str(a_csv)])
-    assert rc == 0, err
-    shutil.copy(a_pt, copy_pt)
-    assert run_main(capsys, ["--resume", str(a_pt), "--epochs", "2"])[0] == 0
-    original = {path: path.read_bytes() for path in (a_pt, a_csv)}
-
-    rc, _, err = run_main(capsys, ["--resume", str(copy_pt), "--epochs", "2"])
-    assert rc == 2 and "--log" in one_error_line(err), err
-    rc, _, err = run_main(capsys, ["--resume", str(copy_pt), "--epochs", "2", "--log", str(copy_csv)])
-    assert rc == 0, err
-    assert {path: path.read_bytes() for path in original} == original
-    assert torch.load(copy_pt, weights_only=True)["training"]["epoch"] == 2
-    assert numbers(read_csv(copy_csv)) == numbers(read_csv(a_csv))
-
-
-def test_closing_a_trainer_closes_every_env_it_made_the_probe_env_too():
-    """Trainer.close closes the env probe_env built (kept for its compute_reward) as well as the
-    vector env; before, the probe env was left open."""
-    trainer = mhrl.Trainer(tiny_settings(env="FetchPush-v4", episodes=2, eval_episodes=2, vector="sync"))
-    trainer.open_envs()
-    closed = []
-    for name in ("env", "envs"):
-        env = getattr(trainer, name)
-        env.close = lambda real=env.close, name=name: closed.append(name) or real()
-    trainer.close()
-    assert sorted(closed) == ["env", "envs"]
-
-
+# ==================================================================================================
+# Interrupts and processes: SIGPIPE, SIGINT, SIGTERM, SIGKILL, a dying shard
+# ==================================================================================================
 MHRL = os.path.join(HERE, "mhrl.py")
 
 
@@ -1305,9 +1342,10 @@ def within(seconds: float, condition) -> bool:
 
 def start_long_run(folder, vector: str) -> subprocess.Popen:
     """python mhrl.py in a session of its own (its own process group, as a job in a terminal), for
-    1000 epochs of the MINI budget, logging run.csv and saving run.pt in folder."""
-    return subprocess.Popen([sys.executable, MHRL, *MINI, "--vector", vector, "--epochs", "1000",
-                             "--log", str(folder / "run.csv"), "--save", str(folder / "run.pt")],
+    1000 epochs of FetchPush at the TINY schedule, logging run.csv and saving run.pt in folder."""
+    return subprocess.Popen([sys.executable, MHRL, "--env", "FetchPush-v4", *TINY, "--precision", "fp32",
+                             "--vector", vector, "--epochs", "1000", "--log", str(folder / "run.csv"),
+                             "--save", str(folder / "run.pt")],
                             cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
 
@@ -1327,6 +1365,35 @@ def end_process_group(process: subprocess.Popen, children: list[int]) -> None:
     for pid in children:
         if alive(pid):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_a_reader_that_stops_reading_ends_the_run_quietly_with_exit_code_141(tmp_path):
+    """`python mhrl.py ... | head -1`: no BrokenPipeError traceback, the exit status of SIGPIPE."""
+    run = subprocess.Popen([sys.executable, os.path.join(HERE, "mhrl.py"), "--env", "PointMaze_Medium_Diverse_GR-v3",
+                            *TINY, "--epochs", "200", "--cycles", "1", "--eval-episodes", "1"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
+    assert run.stdout.readline().startswith(b"mhrl: PointMaze")
+    run.stdout.close()  # as head does after its line
+    _, err = run.communicate(timeout=300)
+    assert run.returncode == 141 and err == b"", err.decode()
+
+
+def test_a_shard_process_that_dies_is_named_in_a_one_line_error():
+    """When a ShardedVectorEnv process dies (here: SIGKILL), the next step raises RunFailed, one line
+    naming the process and how it ended (not an EOFError traceback, not a hang); close() still works."""
+    envs = mhrl.ShardedVectorEnv("FetchPush-v4", 2, 2)
+    try:
+        envs.reset(seed=[1, 2])
+        victim = envs.processes[1]
+        os.kill(victim.pid, signal.SIGKILL)
+        victim.join(5)
+        with pytest.raises(mhrl.RunFailed) as failure:
+            envs.step(np.zeros((2, 4), np.float32))
+        message = str(failure.value)
+        assert str(victim.pid) in message and "SIGKILL" in message and "\n" not in message, message
+    finally:
+        envs.close()
+    assert not any(process.is_alive() for process in envs.processes)
 
 
 INTERRUPTS = [("shards", signal.SIGINT), ("shards", signal.SIGTERM), ("async", signal.SIGINT), ("sync", signal.SIGTERM)]
@@ -1386,11 +1453,15 @@ def test_interrupted_runs_stop_cleanly_and_resume_as_if_never_interrupted(tmp_pa
         epochs = state["training"]["epoch"] + 1
         assert epochs >= 2 and numbers(read_csv(log)) in (saved, saved[:-1]), vector
         assert sorted(os.listdir(folder)) == ["run.csv", "run.pt"], vector
-        rc, _, err = run_main(capsys, ["--resume", str(checkpoint), "--epochs", str(epochs), "--vector", "sync"])
+        # One thread, as the uninterrupted run below: a resume does not keep --threads, and at two threads
+        # the matrix products sum in another order (rows were seen to differ in the eighth digit).
+        rc, _, err = run_main(capsys, ["--resume", str(checkpoint), "--epochs", str(epochs), "--vector", "sync",
+                                       "--threads", "1"])
         assert rc == 0, err
         if epochs not in uninterrupted:
             reference = tmp_path / f"uninterrupted-{epochs}.csv"
-            rc, _, err = run_main(capsys, [*MINI, "--vector", "sync", "--epochs", str(epochs), "--log", str(reference)])
+            rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--precision", "fp32", "--vector", "sync",
+                                           "--epochs", str(epochs), "--log", str(reference)])
             assert rc == 0, err
             uninterrupted[epochs] = numbers(read_csv(reference))
         assert same_rows(numbers(read_csv(log)), uninterrupted[epochs]), (vector, signum.name)
@@ -1407,7 +1478,8 @@ def test_a_run_holds_its_files_while_it_runs_and_killed_outright_leaves_no_proce
         for args in (["--save", str(checkpoint), "--log", str(tmp_path / "other.csv"), "--overwrite"],
                      ["--log", str(log), "--save", str(tmp_path / "other.pt"), "--overwrite"],
                      ["--resume", str(checkpoint), "--epochs", "2000"]):
-            rc, _, err = run_main(capsys, [*MINI, "--vector", "sync", "--epochs", "1", *args])
+            rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--precision", "fp32", "--vector", "sync",
+                                           "--epochs", "1", *args])
             assert rc == 2 and "in use" in one_error_line(err), err
         children = children_of(process.pid)
         assert len(children) == 2, children
@@ -1422,9 +1494,9 @@ def test_a_run_holds_its_files_while_it_runs_and_killed_outright_leaves_no_proce
     assert [int(r["epoch"]) for r in read_csv(log)] == list(range(1, epoch + 2))
 
 
-# --------------------------------------------------------------------------------------------------
-# 10c. Precision (bf16 products, fp32 geometry), progress, --minutes, the planner's diagnostics
-# --------------------------------------------------------------------------------------------------
+# ==================================================================================================
+# Precision: bf16 products, fp32 geometry
+# ==================================================================================================
 def every_linear(agent):
     """(Sequential, index, layer) for every Linear layer of the agent's networks."""
     return [(block, i, layer) for name in agent.NETWORKS for block in getattr(agent, name).modules()
@@ -1434,9 +1506,8 @@ def every_linear(agent):
 
 def test_fp32_precision_changes_no_layer_and_no_number():
     info = env_info()
-    torch.manual_seed(0)
-    agent = mhrl.Agent(tiny_settings(), info)
-    twin = __import__("copy").deepcopy(agent)
+    agent = make_agent(0, info)
+    twin = copy.deepcopy(agent)
     mhrl.use_matmul_precision(agent, "fp32")
     assert all(type(layer) is torch.nn.Linear for _, _, layer in every_linear(agent))
     batch, triplets = synthetic_batch(info, 64, seed=1)
@@ -1448,9 +1519,8 @@ def test_fp32_precision_changes_no_layer_and_no_number():
 
 def test_bf16_rounds_only_hidden_products_and_keeps_heads_distances_losses_and_adam_fp32():
     info = env_info()
-    torch.manual_seed(0)
-    agent = mhrl.Agent(tiny_settings(), info)
-    reference = __import__("copy").deepcopy(agent)
+    agent = make_agent(0, info)
+    reference = copy.deepcopy(agent)
     mhrl.use_matmul_precision(agent, "bf16")
     for block, i, layer in every_linear(agent):  # a LayerNorm follows: bf16; an output layer: fp32
         followed_by_norm = i + 1 < len(block) and isinstance(block[i + 1], torch.nn.LayerNorm)
@@ -1519,27 +1589,30 @@ def test_the_log_and_checkpoint_record_the_precision_used_and_a_resume_keeps_it(
     assert [row["precision"] for row in read_csv(log2)] == ["bf16", "bf16"]
 
 
-LAPTOP_FOR_TESTS = {"PointMaze": {"cycles": 2, "episodes": 2, "updates": 3, "batch_size": 32, "eval_episodes": 2,
-                                   "vector": "sync"}}
-
-
+# ==================================================================================================
+# Presets, progress and --minutes
+# ==================================================================================================
 def test_a_preset_fills_the_schedule_flags_not_given_and_the_log_and_checkpoint_record_it(tmp_path, capsys,
                                                                                           monkeypatch):
-    monkeypatch.setitem(mhrl.PRESETS, "laptop", LAPTOP_FOR_TESTS)
+    monkeypatch.setitem(mhrl.PRESETS, "laptop", TINY_PRESET)
     log, checkpoint = tmp_path / "run.csv", tmp_path / "run.pt"
     rc, out, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--preset", "laptop", "--updates", "4",
                                    "--epochs", "1", "--hidden", "32", "--threads", "1", "--precision", "fp32",
                                    "--log", str(log), "--save", str(checkpoint)])
-    assert rc == 0 and "laptop preset" in out and "2 cycles x (2 episodes, 4 updates of 32)" in out
+    assert UPDATES != 4  # the given --updates differs from the preset's, so that it shows it wins
+    assert rc == 0 and "laptop preset" in out
+    assert f"{CYCLES} cycles x ({EPISODES} episodes, 4 updates of {BATCH})" in out
     row = read_csv(log)[0]
-    assert row["preset"] == "laptop" and int(row["updates"]) == 2 * 4 and int(row["env_steps"]) == 2 * 2 * 600  # 600 steps an episode
+    assert row["preset"] == "laptop" and int(row["updates"]) == CYCLES * 4
+    assert int(row["env_steps"]) == CYCLES * EPISODES * 600  # 600 steps an episode
     saved = torch.load(checkpoint, weights_only=True)["settings"]
-    assert (saved["preset"], saved["cycles"], saved["updates"], saved["batch_size"]) == ("laptop", 2, 4, 32)
+    assert (saved["preset"], saved["cycles"], saved["updates"], saved["batch_size"]) == ("laptop", CYCLES, 4, BATCH)
     assert saved["lr"] == mhrl.Settings().lr and saved["hidden"] == 32  # the maths is the flags', not the preset's
     rc, _, err = run_main(capsys, ["--resume", str(checkpoint), "--preset", "paper"])
     assert rc == 2 and "--preset differs from the run being resumed" in err
     rc, _, _ = run_main(capsys, ["--resume", str(checkpoint), "--epochs", "2"])  # keeps the run's schedule
-    assert rc == 0 and [(r["preset"], r["updates"]) for r in read_csv(log)] == [("laptop", "8"), ("laptop", "16")]
+    assert rc == 0 and [(r["preset"], int(r["updates"])) for r in read_csv(log)] == [("laptop", CYCLES * 4),
+                                                                                    ("laptop", 2 * CYCLES * 4)]
     rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", "--preset", "laptop", "--epochs", "1"])
     assert rc == 2 and err.count("\n") == 1 and "--preset laptop has schedules for PointMaze, not for 'FetchPush-v4'" in err
 
@@ -1547,11 +1620,13 @@ def test_a_preset_fills_the_schedule_flags_not_given_and_the_log_and_checkpoint_
 def test_benchmark_applies_the_preset_of_each_env_it_times_not_of_the_default_env(capsys, monkeypatch):
     # The default --env is FetchPush, which has no laptop schedule: the benchmark must not refuse a
     # PointMaze benchmark for it, and must time PointMaze at PointMaze's schedule.
-    monkeypatch.setitem(mhrl.PRESETS, "laptop", LAPTOP_FOR_TESTS)
+    monkeypatch.setitem(mhrl.PRESETS, "laptop", TINY_PRESET)
     rc, out, err = run_main(capsys, ["--benchmark", "PointMaze_Medium_Diverse_GR-v3", "--preset", "laptop",
                                      "--updates", "2", "--hidden", "32", "--threads", "1", "--precision", "fp32"])
     assert rc == 0 and err == ""
-    assert "laptop preset" in out and "2 cycles x 2 episodes x 2 updates of 32, 2 eval episodes" in out
+    assert "laptop preset" in out and UPDATES != 2
+    assert (f"{CYCLES} cycles x {EPISODES} episodes x 2 updates of {BATCH}, "
+            f"{TINY_SCHEDULE['eval_episodes']} eval episodes") in out
 
 
 def test_the_presets_set_only_schedule_flags_the_same_ones_for_every_env_family_and_paper_is_the_defaults():
@@ -1570,7 +1645,7 @@ def test_the_presets_set_only_schedule_flags_the_same_ones_for_every_env_family_
 
 def test_minutes_stops_at_the_first_epoch_end_after_the_limit_and_a_resume_trains_on(tmp_path, capsys):
     log, checkpoint = tmp_path / "run.csv", tmp_path / "run.pt"
-    args = ["--env", "PointMaze_Medium_Diverse_GR-v3", "--epochs", "5", *TINY, "--log", str(log),
+    args = ["--env", "FetchPush-v4", "--epochs", "5", *TINY, "--log", str(log),
             "--save", str(checkpoint)]
     rc, out, _ = run_main(capsys, args + ["--minutes", "0.0001"])  # 6 ms: over after the first epoch
     assert rc == 0 and "stopping after epoch 1: --minutes 0.0001 reached" in out
@@ -1636,86 +1711,170 @@ def test_minutes_counts_the_training_clock_the_log_reports_not_the_time_between_
     assert "stopping after epoch 6: --minutes 1 reached (1.2 min)" in capsys.readouterr().out
 
 
-def test_acting_flat_makes_a_hierarchical_agent_act_as_the_flat_baseline():
-    info = env_info()
-    torch.manual_seed(0)
-    agent = mhrl.Agent(tiny_settings(agent="hier"), info)
-    rng = np.random.default_rng(0)
-    state, goal = rng.standard_normal((5, 6)).astype(np.float32), rng.standard_normal((5, 3)).astype(np.float32)
-    planned = agent.act(state, goal)
-    with mhrl.acting_flat(agent):
-        flat = agent.act(state, goal)
-    assert agent.hierarchical
-    with torch.no_grad():
-        direct = agent.worker(agent.state_norm(state), agent.goal_norm(goal)).numpy()
-    assert np.array_equal(flat, direct) and not np.allclose(planned, direct)
+# ==================================================================================================
+# The command line and bad input: one line on stderr, exit code 2 (1 for a run that fails)
+# ==================================================================================================
+def write_plain_dict(path):
+    torch.save({"weights": torch.zeros(3)}, path)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_planner_diagnostics_bound_gap_is_eq_9s_gap_and_subgoal_distances_are_in_goal_units(seed):
-    """bound_gap is Q(z1^(N), z_g) - J with the z1^(N) of J itself (Eq. 8), written out here, and so
-    >= 0 on every state for an MRN critic, also when decoded subgoals leave the normaliser's +-5
-    (computing Q(z1, z_g) with a clamped subgoal, as mhrl once did, gave a different z1 and a
-    negative gap). The subgoal distances are those of the unclamped subgoal, un-normalised."""
-    info = env_info()
-    torch.manual_seed(seed)
-    agent = mhrl.Agent(tiny_settings(agent="hier", hops=2), info)
-    rng = np.random.default_rng(seed)
-    n, T = 3, info.horizon
-    episodes = [{"state": rng.standard_normal((n, T + 1, 6)).astype(np.float32),
-                 "achieved_goal": rng.standard_normal((n, T + 1, 3)).astype(np.float32),
-                 "goal": np.repeat(rng.standard_normal((n, 1, 3)), T, 1).astype(np.float32),
-                 "action": np.zeros((n, T, 2), np.float32)}]
-    agent.goal_norm.mean, agent.goal_norm.std = torch.tensor([1.0, -2.0, 0.5]), torch.tensor([2.0, 0.5, 1.0])
-    with torch.no_grad():
-        agent.decoder.net[-1].weight.mul_(200.0)  # decoded goals far beyond +-5
-    states = torch.from_numpy(episodes[0]["state"][:, :-1].reshape(-1, 6))
-    goals = episodes[0]["goal"].reshape(-1, 3)
-    critic, worker, planner, decoder = agent.critic, agent.worker, agent.planner, agent.decoder
-    with torch.no_grad():
-        state, goal = agent.state_norm(states), agent.goal_norm(goals)
-        J = hand_eq_8(critic, worker, planner, decoder, state, goal, None, 2)
-        z_g = critic.e2(torch.cat([state, goal], -1))  # z_w^(0)
-        z_w1 = planner(critic.e1(torch.cat([state, worker(state, goal)], -1)), z_g)
-        z_w2 = planner(critic.e1(torch.cat([state, worker(state, decoder(z_w1))], -1)), z_w1)
-        subgoal = decoder(z_w2)  # D(z_w^(N)), N = 2
-        assert (subgoal.abs() > agent.s.clip_normalised).any(-1).float().mean() > 0.5
-        gap = -hand_distance(critic, critic.e1(torch.cat([state, worker(state, subgoal)], -1)), z_g) - J
-    assert float(gap.min()) >= -1e-5  # Eq. (9) applied N times, for any MRN weights
-    diagnostics = mhrl.planner_diagnostics(agent, episodes)
-    assert diagnostics["bound_gap"] == pytest.approx(float(gap.mean()), rel=1e-4, abs=1e-5)
-    raw_subgoal = (subgoal * agent.goal_norm.std + agent.goal_norm.mean).numpy()
-    achieved = episodes[0]["achieved_goal"][:, :-1].reshape(-1, 3)
-    assert diagnostics["subgoal_to_goal"] == pytest.approx(np.linalg.norm(raw_subgoal - goals, axis=-1).mean(),
-                                                           rel=1e-5)
-    assert diagnostics["subgoal_to_achieved"] == pytest.approx(
-        np.linalg.norm(raw_subgoal - achieved, axis=-1).mean(), rel=1e-5)
+def write_text(path):
+    path.write_text("not a checkpoint\n")
 
 
-def test_the_log_has_the_planners_diagnostics_for_hier_and_leaves_them_empty_for_flat(tmp_path, capsys):
-    for agent in ["hier", "flat"]:
-        log = tmp_path / f"{agent}.csv"
-        rc, _, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--agent", agent, "--epochs", "1",
-                                     *TINY, "--log", str(log)])
-        assert rc == 0
-        row = read_csv(log)[0]
-        diagnostics = ["success_rate_flat_acting", "bound_gap", "subgoal_to_goal", "subgoal_to_achieved"]
-        if agent == "hier":
-            assert all(row[k] not in ("", "nan") for k in diagnostics)
-            assert float(row["bound_gap"]) >= -1e-5
-            assert 0 <= float(row["success_rate_flat_acting"]) <= 1
+BAD_INPUTS = [
+    (["--env", "NoSuchEnv-v0"], None, "unknown env"),
+    (["--env", "CartPole-v1"], None, "not goal-conditioned"),
+    (["--hops", "0"], None, "--hops"),
+    (["--hops", "two"], None, "--hops"),
+    (["--batch-size", "0"], None, "--batch-size"),
+    (["--reg", "-1"], None, "--reg"),
+    (["--eval", "{tmp}/missing.pt"], None, "does not exist"),
+    (["--resume", "{tmp}/missing.pt"], None, "does not exist"),
+    (["--eval", "{tmp}/plain.pt"], write_plain_dict, "not an mhrl checkpoint"),
+    (["--eval", "{tmp}/text.pt"], write_text, "cannot read checkpoint"),
+    (["--resume", "{tmp}/text.pt"], write_text, "cannot read checkpoint"),
+    (["--env", "FetchPush-v4", "--worker", "quadrants"], None, "quadrants"),
+]
+FLOAT_FLAGS = ["--" + f.name.replace("_", "-") for f in dataclasses.fields(mhrl.Settings) if "float" in str(f.type)]
+BAD_INPUTS += [([flag, value], None, flag) for flag in FLOAT_FLAGS for value in ["nan", "inf"]]
+
+
+@pytest.mark.parametrize("args, prepare, message", BAD_INPUTS, ids=[" ".join(a) for a, _, _ in BAD_INPUTS])
+def test_bad_input_gives_one_line_error_and_exit_code_2(tmp_path, capsys, args, prepare, message):
+    """Wrong input ends with 'mhrl.py: error: ...' on one line, exit code 2, no traceback."""
+    if prepare is not None:
+        prepare(tmp_path / os.path.basename(args[-1]))
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    rc, out, err = run_main(capsys, [*TINY, "--epochs", "1", *args])  # args last: they win
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mhrl.py: error: "), err
+    assert message in lines[0] and "Traceback" not in err
+
+
+def test_nan_loss_stops_the_run_with_a_message_and_keeps_the_finished_epochs(tmp_path, capsys, monkeypatch):
+    """A loss that turns NaN in epoch 2 ends the run with exit code 1 and a one-line message; the log
+    keeps epoch 1's row and the checkpoint stays at epoch 1."""
+    real, calls = mhrl.trajectory_regulariser, []
+
+    def regulariser_that_diverges(*args):
+        calls.append(1)
+        value = real(*args)
+        return value * float("nan") if len(calls) > CYCLES * UPDATES else value  # the updates of epoch 1
+
+    monkeypatch.setattr(mhrl, "trajectory_regulariser", regulariser_that_diverges)
+    log, checkpoint = tmp_path / "log.csv", tmp_path / "run.pt"
+    rc, out, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--epochs", "3", "--log", str(log),
+                                     "--save", str(checkpoint)])
+    assert rc == 1
+    assert "diverged" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert [int(r["epoch"]) for r in read_csv(log)] == [1]
+    assert torch.load(checkpoint, weights_only=True)["training"]["epoch"] == 1
+
+
+def test_mujoco_3_12_gives_one_line_error_for_fetch(capsys, monkeypatch):
+    """With mujoco >= 3.12 (which breaks gymnasium-robotics 1.4.2's Fetch envs) FetchPush fails cleanly."""
+    import mujoco
+    monkeypatch.setattr(mujoco, "__version__", "3.12.0")
+    rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--epochs", "1"])
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and "mujoco 3.12.0" in lines[0] and "mujoco<3.12" in lines[0], err
+
+
+def change(*keys, to=None, drop=False, shrink=False):
+    """A function that changes state[keys[0]][keys[1]]...: deletes it, sets it, or cuts a tensor to one row."""
+    def apply(state):
+        for key in keys[:-1]:
+            state = state[key]
+        if drop:
+            del state[keys[-1]]
+        elif shrink:
+            state[keys[-1]] = state[keys[-1]][:1]
         else:
-            assert all(row[k] == "" for k in diagnostics)
-        # The penalty part of worker_loss, for both agents: weight * mean((a / max_action)^2) lies in
-        # [0, weight] (tanh actions), and the rest of worker_loss, mean(-Q) = a mean MRN distance, is >= 0.
-        penalty = float(row["action_penalty"])
-        assert 0 <= penalty <= mhrl.Settings().action_penalty
-        assert penalty <= float(row["worker_loss"]) + 1e-6
+            state[keys[-1]] = to
+    return apply
 
 
-# --------------------------------------------------------------------------------------------------
-# 11. The agent learns
-# --------------------------------------------------------------------------------------------------
+def first_critic_weight(state):
+    return next(iter(state["agent"]["networks"]["critic"]))
+
+
+DAMAGED_CHECKPOINTS = [  # (flag, change, words the message must hold)
+    ("--eval", change("agent", "networks", "critic", drop=True), "critic"),
+    ("--resume", change("agent", "networks", "critic", drop=True), "critic"),
+    ("--eval", change("training", drop=True), "training"),
+    ("--resume", change("training", "buffer", drop=True), "buffer"),
+    ("--resume", change("training", "epoch", to="one"), "epoch"),
+    ("--eval", change("agent", "normalisers", "state", "sum", to=torch.zeros(3, dtype=torch.float64)), "sum"),
+    ("--resume", change("training", "buffer", "data", "state", to=torch.zeros(2, 51, 3)), "state"),
+    ("--eval", lambda s: change("agent", "networks", "critic", first_critic_weight(s), shrink=True)(s), "critic"),
+    ("--resume", lambda s: change("agent", "networks", "critic", first_critic_weight(s), shrink=True)(s), "critic"),
+    ("--eval", change("settings", "hops", to=0), "--hops"),
+    ("--resume", change("settings", "lr", to=float("nan")), "--lr"),
+    ("--resume", change("settings", "agent", to="deep"), "agent"),
+    ("--eval", change("settings", "hidden", to="wide"), "hidden"),
+]
+
+
+@pytest.mark.parametrize("flag, damage, message", DAMAGED_CHECKPOINTS,
+                         ids=[f"{flag}-{i}-{message}" for i, (flag, _, message) in enumerate(DAMAGED_CHECKPOINTS)])
+def test_a_damaged_checkpoint_gives_one_line_error_and_exit_code_2(tmp_path, capsys, finished_run, flag, damage,
+                                                                   message):
+    """A file in the checkpoint format with a part missing, a tensor of the wrong shape, or settings
+    the command line would refuse, is refused with one line naming the file and the part."""
+    state = torch.load(finished_run[0], weights_only=True)
+    damage(state)
+    torch.save(state, tmp_path / "damaged.pt")
+    more = ["--epochs", "2", "--log", str(tmp_path / "damaged.csv")] if flag == "--resume" else []
+    rc, _, err = run_main(capsys, [flag, str(tmp_path / "damaged.pt"), "--threads", "1", *more])
+    line = one_error_line(err)
+    assert rc == 2 and line.startswith("mhrl.py: error: ") and "damaged.pt" in line and message in line, err
+    assert not (tmp_path / "damaged.csv").exists()
+
+
+# ==================================================================================================
+# tutorial.md quotes mhrl.py exactly; this file's maths part is what `-m maths` runs
+# ==================================================================================================
+def python_blocks(markdown: str) -> list[tuple[int, str]]:
+    """(line number, text) of every ```python fenced block, indented ones (in list items) included."""
+    pattern = re.compile(r"^[ \t]*```python[ \t]*\n(.*?)^[ \t]*```", flags=re.S | re.M)
+    return [(markdown.count("\n", 0, m.start()) + 1, m.group(1)) for m in pattern.finditer(markdown)]
+
+
+def test_every_python_block_of_the_tutorial_is_quoted_from_mhrl():
+    """Every ```python block of tutorial.md appears in mhrl.py (whitespace ignored): no drift."""
+    path = os.path.join(HERE, "tutorial.md")
+    assert os.path.isfile(path), "tutorial.md is missing: it is part of the product and must quote mhrl.py"
+    with open(path) as f:
+        blocks = python_blocks(f.read())
+    with open(os.path.join(HERE, "mhrl.py")) as f:
+        source = re.sub(r"\s+", "", f.read())
+    assert blocks, "tutorial.md has no ```python blocks quoting mhrl.py"
+    drifted = [(line, text) for line, text in blocks if re.sub(r"\s+", "", text) not in source]
+    report = "\n".join(f"  tutorial.md:{line}: {text.strip().splitlines()[0] if text.strip() else '(empty)'}"
+                       for line, text in drifted)
+    assert not drifted, f"{len(drifted)} of {len(blocks)} python blocks are not in mhrl.py:\n{report}"
+
+
+def test_every_test_of_the_maths_part_is_marked_maths_and_no_other_is():
+    """`pytest -m maths` runs exactly Part I: each test between its banner and Part II's carries @maths,
+    and no test after it does (a plumbing test marked maths would slow the fast part down)."""
+    with open(__file__) as f:
+        lines = f.read().splitlines()
+    part_1, part_2 = (next(number for number, line in enumerate(lines, 1) if line.startswith(f"# PART {part}."))
+                      for part in ("I", "II"))
+    tests = {name: value for name, value in globals().items() if name.startswith("test_") and callable(value)}
+    assert len(tests) > 60
+    wrongly = [name for name, test in tests.items()
+               if (part_1 < test.__code__.co_firstlineno < part_2)
+               != any(mark.name == "maths" for mark in getattr(test, "pytestmark", []))]
+    assert not wrongly, f"marked maths but not in Part I, or in Part I but not marked: {wrongly}"
+
+
+# ==================================================================================================
+# The agent learns
+# ==================================================================================================
 # A flat MRN DDPG+HER agent (the critic, worker, HER, normalisers, collection and evaluation the
 # hierarchy is built on) on the small U maze, 300 steps per episode. Checked on this machine: with
 # zero action 0 of 200 episodes succeed; this run's last-epoch success over 20 episodes was 0.60,
@@ -1736,27 +1895,3 @@ def test_agent_learns_to_reach_goals_in_a_small_maze(tmp_path, capsys):
     assert rc == 0, err
     success = [float(row["success_rate"]) for row in read_csv(tmp_path / "learn.csv")]
     assert success[-1] >= 0.4, f"success rate per epoch {success}: the agent did not learn"
-
-
-# --------------------------------------------------------------------------------------------------
-# 12. tutorial.md quotes mhrl.py exactly
-# --------------------------------------------------------------------------------------------------
-def python_blocks(markdown: str) -> list[tuple[int, str]]:
-    """(line number, text) of every ```python fenced block, indented ones (in list items) included."""
-    pattern = re.compile(r"^[ \t]*```python[ \t]*\n(.*?)^[ \t]*```", flags=re.S | re.M)
-    return [(markdown.count("\n", 0, m.start()) + 1, m.group(1)) for m in pattern.finditer(markdown)]
-
-
-def test_every_python_block_of_the_tutorial_is_quoted_from_mhrl():
-    """Every ```python block of tutorial.md appears in mhrl.py (whitespace ignored): no drift."""
-    path = os.path.join(HERE, "tutorial.md")
-    assert os.path.isfile(path), "tutorial.md is missing: it is part of the product and must quote mhrl.py"
-    with open(path) as f:
-        blocks = python_blocks(f.read())
-    with open(os.path.join(HERE, "mhrl.py")) as f:
-        source = re.sub(r"\s+", "", f.read())
-    assert blocks, "tutorial.md has no ```python blocks quoting mhrl.py"
-    drifted = [(line, text) for line, text in blocks if re.sub(r"\s+", "", text) not in source]
-    report = "\n".join(f"  tutorial.md:{line}: {text.strip().splitlines()[0] if text.strip() else '(empty)'}"
-                       for line, text in drifted)
-    assert not drifted, f"{len(drifted)} of {len(blocks)} python blocks are not in mhrl.py:\n{report}"
