@@ -17,6 +17,7 @@ the learning run (`LEARNING_RUN`).
 import copy
 import csv
 import dataclasses
+import hashlib
 import math
 import os
 import re
@@ -831,6 +832,16 @@ def test_normaliser_statistics_come_from_her_relabelled_samples_of_the_stored_ep
     assert abs(agent.state_norm.mean[1].item() - 4.5) < 0.25
 
 
+@maths
+def test_normaliser_denormalise_inverts_the_normalisation_inside_the_clips():
+    """denormalise(normalise(x)) = x for x within the clips: a decoded subgoal maps back to env units."""
+    norm = mhrl.Normaliser(3, std_floor=0.01, clip_raw=200.0, clip_normalised=5.0)
+    norm.update(np.random.default_rng(0).normal([1.0, -2.0, 0.5], [2.0, 0.5, 1.0], size=(500, 3)))
+    x = torch.tensor([[1.5, -2.2, 0.4], [0.0, -1.0, 2.0]])
+    torch.testing.assert_close(norm.denormalise(norm(x)), x)
+    torch.testing.assert_close(norm.denormalise(torch.zeros(1, 3)), norm.mean[None])
+
+
 def acting_constantly(agent, action):
     """The agent, its worker changed to output the given action in every state (a zero last layer)."""
     with torch.no_grad():
@@ -1189,6 +1200,53 @@ def test_eval_refuses_a_flag_that_conflicts_with_the_checkpoint_and_takes_one_th
     rc, out, err = run_main(capsys, ["--eval", str(checkpoint), "--env", "FetchPush-v4", "--hidden", "16",
                                      "--precision", "bf16", "--eval-episodes", "2", "--threads", "1"])
     assert rc == 0 and "FetchPush-v4 hier agent, small worker, epoch 1: success rate" in out, err
+
+
+def test_load_trained_gives_the_checkpoints_agent_with_its_changes_and_restores_checks(tmp_path, finished_run):
+    checkpoint, _ = finished_run
+    trainer = mhrl.load_trained(str(checkpoint), eval_episodes=3, threads=1)
+    try:
+        state = torch.load(checkpoint, weights_only=True)
+        assert trainer.epoch == state["training"]["epoch"] == 1 and trainer.s.eval_episodes == 3
+        for name, tensors in state["agent"]["networks"].items():
+            for key, value in tensors.items():
+                assert torch.equal(getattr(trainer.agent, name).state_dict()[key], value), (name, key)
+        assert torch.equal(trainer.agent.goal_norm.mean, mhrl.load_trained(str(checkpoint)).agent.goal_norm.mean)
+    finally:
+        trainer.close()
+    first_weight = next(iter(state["agent"]["networks"]["critic"]))
+    state["agent"]["networks"]["critic"][first_weight] = torch.zeros(3)
+    torch.save(state, tmp_path / "damaged.pt")
+    with pytest.raises(mhrl.UsageError, match="does not fit its own settings: agent.networks.critic"):
+        mhrl.load_trained(str(tmp_path / "damaged.pt"))
+
+
+def test_every_log_row_and_checkpoint_names_the_code_that_made_it(tmp_path, finished_run):
+    """code_sha256 is the running mhrl.py's hash; code_commit is HEAD only while that file is committed
+    and unchanged there; the torch version and the CPU's AMX flag come with it."""
+    checkpoint, log = finished_run
+    with open(os.path.join(HERE, "mhrl.py"), "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()[:12]
+    row = read_csv(log)[0]
+    assert row["code_sha256"] == digest and row["torch_version"] == torch.__version__
+    assert row["cpu_amx"] == str(mhrl.cpu_has_amx_bf16())
+    assert torch.load(checkpoint, weights_only=True)["provenance"]["code_sha256"] == digest
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    copy = repo / "mhrl.py"
+    shutil.copy(os.path.join(HERE, "mhrl.py"), copy)
+    git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t", "-c", "safe.directory=*"]
+    subprocess.run([*git, "init", "-q"], check=True)
+    assert mhrl.code_provenance.__wrapped__(str(copy))["code_commit"] == ""  # not committed yet
+    subprocess.run([*git, "add", "mhrl.py"], check=True)
+    subprocess.run([*git, "commit", "-qm", "x"], check=True)
+    head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    assert mhrl.code_provenance.__wrapped__(str(copy)) == {"code_sha256": digest, "code_commit": head,
+                                                           "torch_version": str(torch.__version__),
+                                                           "cpu_amx": mhrl.cpu_has_amx_bf16()}
+    copy.write_text(copy.read_text() + "\n# edited\n")
+    edited = mhrl.code_provenance.__wrapped__(str(copy))
+    assert edited["code_commit"] == "" and edited["code_sha256"] != digest
 
 
 def test_closing_a_trainer_closes_every_env_it_made_the_probe_env_too():
@@ -1855,6 +1913,19 @@ def test_every_python_block_of_the_tutorial_is_quoted_from_mhrl():
     report = "\n".join(f"  tutorial.md:{line}: {text.strip().splitlines()[0] if text.strip() else '(empty)'}"
                        for line, text in drifted)
     assert not drifted, f"{len(drifted)} of {len(blocks)} python blocks are not in mhrl.py:\n{report}"
+
+
+def test_the_tutorials_copy_this_example_runs_and_its_assertions_hold():
+    """The ```python example block of tutorial.md ("Copy this into your code") runs in a fresh Python
+    process next to mhrl.py and exits cleanly: its imports from mhrl exist with the signatures it uses,
+    and its own assertions (shapes, no gradient into the frozen nets, J <= the direct Q of Eq. 9) hold."""
+    with open(os.path.join(HERE, "tutorial.md")) as f:
+        examples = re.findall(r"^```python example[ \t]*\n(.*?)^```[ \t]*$", f.read(), flags=re.S | re.M)
+    assert len(examples) == 1, f"tutorial.md has {len(examples)} ```python example blocks; it should have one"
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # tiny matrices: one thread is fastest, on a shared machine too
+    run = subprocess.run([sys.executable, "-c", examples[0]], cwd=HERE, env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0, f"the tutorial's example exited with {run.returncode}:\n{run.stderr}"
 
 
 def test_every_test_of_the_maths_part_is_marked_maths_and_no_other_is():
