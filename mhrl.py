@@ -77,6 +77,9 @@ class Settings:
     updates: int = setting(40, "gradient updates per cycle")
     batch_size: int = setting(1024, "transitions per minibatch, and regulariser triplets per minibatch")
     eval_episodes: int = setting(100, "deterministic evaluation episodes after each epoch")
+    flat_acting_every: int = setting(5, "hier: every this many epochs and at the last (--epochs) one, evaluate "
+                                     "again on the same episodes acting flat, a = pi_ll(s, g) (the log's "
+                                     "success_rate_flat_acting; 0: never)")
     # Optimisation
     lr: float = setting(1e-3, "Adam learning rate of critic, worker, planner and decoder")
     gamma: float = setting(0.98, "discount")
@@ -877,12 +880,14 @@ class Trainer:
                 **{f"{part}_seconds": seconds.parts.get(part, 0.0) for part in ["collect", "update", "eval"]},
                 "epoch_seconds": seconds.total(), "wall_seconds": self.wall_seconds,
                 **{k: v for k, v in evaluation.items() if k != "success_rate"},
-                "precision": s.precision, "preset": s.preset, **self.provenance}
+                "precision": s.precision, "preset": s.preset, "flat_acting_every": s.flat_acting_every,
+                **self.provenance}
 
     def evaluate_epoch(self) -> dict:
         """The epoch's success rate and, for the hierarchical agent, what its planner contributes:
         the same evaluation episodes (same seeds) acted flat, a = pi_ll(s, g), and the diagnostics
-        of `planner_diagnostics` on the states the planner acted from."""
+        of `planner_diagnostics` on the states the planner acted from. The flat-acting evaluation runs
+        every s.flat_acting_every epochs and at the last; its column is empty at the others."""
         s = self.s
         seed = [s.seed, self.epoch, 1]  # evaluation never moves self.rng
         episodes: list[dict] = []
@@ -890,9 +895,11 @@ class Trainer:
                                            np.random.default_rng(seed), episodes)}
         result.update(dict.fromkeys(["success_rate_flat_acting", "bound_gap", "subgoal_to_goal", "subgoal_to_achieved"]))
         if self.agent.hierarchical and s.eval_episodes:
-            with acting_flat(self.agent):
-                result["success_rate_flat_acting"] = evaluate(self.agent, self.eval_envs, self.info, s.eval_episodes,
-                                                              np.random.default_rng(seed))
+            epoch = self.epoch + 1  # the epoch being evaluated
+            if s.flat_acting_every and (epoch % s.flat_acting_every == 0 or epoch == s.epochs):
+                with acting_flat(self.agent):  # a second evaluation as long as the first: not every epoch
+                    result["success_rate_flat_acting"] = evaluate(self.agent, self.eval_envs, self.info,
+                                                                  s.eval_episodes, np.random.default_rng(seed))
             result.update(planner_diagnostics(self.agent, episodes))
         return result
 
@@ -1735,7 +1742,7 @@ def check_settings(s: Settings) -> None:
     for name in positive:
         if getattr(s, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(s, name)}")
-    for name in ["updates", "eval_episodes", "threads", "minutes"]:
+    for name in ["updates", "eval_episodes", "flat_acting_every", "threads", "minutes"]:
         if getattr(s, name) < 0:
             raise UsageError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(s, name)}")
     if s.hops > 16:

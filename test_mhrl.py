@@ -1138,6 +1138,25 @@ def finished_run(tmp_path_factory):
     return checkpoint, log
 
 
+def test_the_flat_acting_evaluation_runs_every_k_epochs_and_at_the_last_and_changes_nothing_else(tmp_path, capsys):
+    """--flat-acting-every K: success_rate_flat_acting at epochs K, 2K, ... and the last, empty at the
+    others, and the same value where it runs as with K = 1; every other number is the same (fp32)."""
+    rows = {}
+    for every in ["1", "2"]:
+        log = tmp_path / f"every{every}.csv"
+        assert run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--epochs", "3", "--precision", "fp32",
+                                 "--vector", "sync", "--flat-acting-every", every, "--log", str(log)])[0] == 0
+        rows[every] = read_csv(log)
+    assert [r["success_rate_flat_acting"] != "" for r in rows["2"]] == [False, True, True]  # epochs 2 and 3 (last)
+    assert [r["flat_acting_every"] for r in rows["2"]] == ["2"] * 3
+    for every_epoch, some_epochs in zip(rows["1"], rows["2"]):
+        for key, value in every_epoch.items():
+            if key not in TIMING_COLUMNS | {"flat_acting_every"} and some_epochs["success_rate_flat_acting"] != "":
+                assert some_epochs[key] == value, key
+            elif key not in TIMING_COLUMNS | {"flat_acting_every", "success_rate_flat_acting"}:
+                assert some_epochs[key] == value, key
+
+
 def test_the_log_has_the_planners_diagnostics_for_hier_and_leaves_them_empty_for_flat(tmp_path, capsys):
     for agent in ["hier", "flat"]:
         log = tmp_path / f"{agent}.csv"
@@ -1913,6 +1932,24 @@ def test_every_python_block_of_the_tutorial_is_quoted_from_mhrl():
     report = "\n".join(f"  tutorial.md:{line}: {text.strip().splitlines()[0] if text.strip() else '(empty)'}"
                        for line, text in drifted)
     assert not drifted, f"{len(drifted)} of {len(blocks)} python blocks are not in mhrl.py:\n{report}"
+
+
+def test_the_tutorials_copy_this_table_gives_each_pieces_lines_in_mhrl():
+    """Each `| `name` | a–b |` row of "Copy this into your code" spans exactly the definition of name in
+    mhrl.py (from its first decorator to its last line), and the line it names is the labelled one."""
+    import ast
+    with open(os.path.join(HERE, "mhrl.py")) as f:
+        source = f.read()
+    spans = {node.name: (min([node.lineno] + [d.lineno for d in node.decorator_list]), node.end_lineno)
+             for node in ast.parse(source).body if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
+    with open(os.path.join(HERE, "tutorial.md")) as f:
+        section = f.read().split("## Copy this into your code")[1].split("\n## ")[0]
+    rows = re.findall(r"\| `(\w+)` \| (\d+)–(\d+) \|", section)
+    assert len(rows) >= 10
+    assert not [(name, a, b) for name, a, b in rows if spans.get(name) != (int(a), int(b))], \
+        [(name, a, b, spans.get(name)) for name, a, b in rows if spans.get(name) != (int(a), int(b))]
+    line = int(re.search(r"read above to learn it\.` \(line (\d+)\)", section).group(1))
+    assert source.splitlines()[line - 1] == "# Everything below runs the method; read above to learn it."
 
 
 def test_the_tutorials_copy_this_example_runs_and_its_assertions_hold():

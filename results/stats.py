@@ -68,16 +68,26 @@ TITLES = {
 
 
 # --- Logs ----------------------------------------------------------------------------------------
+# Columns of mhrl.py's log that are text even when they look like numbers (a hash of digits only).
+TEXT_COLUMNS = {"precision", "preset", "code_sha256", "code_commit", "torch_version", "cpu_amx"}
+
+
 def read_log(path: str) -> dict[str, np.ndarray]:
-    """One CSV log of mhrl.py: column -> array over epochs (text columns stay text)."""
+    """One CSV log of mhrl.py: column -> array over epochs. Numbers become floats, an empty entry NaN
+    (success_rate_flat_acting between the epochs it runs at; every diagnostic of a flat run); text
+    columns stay text."""
     with open(path) as file:
         rows = list(csv.DictReader(file))
     columns = {}
     for key in rows[0] if rows else []:
-        try:
-            columns[key] = np.array([float(r[key]) for r in rows])
-        except ValueError:
-            columns[key] = np.array([r[key] for r in rows])
+        values = [r[key] for r in rows]
+        if key not in TEXT_COLUMNS:
+            try:
+                columns[key] = np.array([float(v) if v != "" else np.nan for v in values])
+                continue
+            except ValueError:
+                pass
+        columns[key] = np.array(values)
     return columns
 
 
@@ -144,9 +154,11 @@ def common_length(runs: list[dict[str, np.ndarray]]) -> int:
 
 
 def final_scores(runs: list[dict[str, np.ndarray]], column: str = "success_rate") -> np.ndarray:
-    """Per run: mean of `column` over the last LAST_EPOCHS epochs every run reached. (runs,)"""
+    """Per run: mean of `column` over the last LAST_EPOCHS epochs every run reached, skipping the
+    epochs where it is empty (success_rate_flat_acting runs every --flat-acting-every epochs). (runs,)"""
     length = common_length(runs)
-    return np.array([run[column][max(0, length - LAST_EPOCHS):length].mean() for run in runs])
+    window = [run[column][max(0, length - LAST_EPOCHS):length] for run in runs]
+    return np.array([w[np.isfinite(w)].mean() if np.isfinite(w).any() else np.nan for w in window])
 
 
 def early_scores(runs: list[dict[str, np.ndarray]]) -> np.ndarray:
@@ -354,9 +366,8 @@ def planner_table(folder: str) -> list[str]:
     subgoal lies; each over the scoring epochs, per seed."""
     lines = []
     for method, runs in experiment_logs(folder).items():
-        # Flat runs leave these columns empty, which read_log keeps as text.
-        if not all(c in runs[0] and runs[0][c].dtype.kind == "f" and np.isfinite(runs[0][c]).all()
-                   for c in PLANNER_COLUMNS):
+        # Flat runs leave these columns empty (NaN); older hierarchical runs lack them.
+        if not all(c in run and np.isfinite(final_scores([run], c)).all() for run in runs for c in PLANNER_COLUMNS):
             continue
         planned, flat_acting = final_scores(runs), final_scores(runs, "success_rate_flat_acting")
         per_seed = {c: ", ".join(f"{v:.3f}" for v in final_scores(runs, c))

@@ -85,3 +85,15 @@ def test_a_log_whose_job_has_not_finished_is_not_scored_and_its_comparisons_are_
         assert stats.claims_table()[2].endswith("| **holds** |")
     finally:
         jobs.results_jobs.cache_clear()
+
+
+def test_an_empty_entry_is_nan_a_hash_stays_text_and_scores_skip_the_epochs_a_column_is_empty(tmp_path):
+    """success_rate_flat_acting runs every --flat-acting-every epochs: its empty entries are NaN, and a
+    run's score over the last epochs averages the entries that are there. A hash of digits stays text."""
+    log = tmp_path / "seed0.csv"
+    mhrl.write_csv(str(log), [{"epoch": e, "success_rate": s, "success_rate_flat_acting": f, "code_sha256": "123456789012"}
+                              for e, s, f in [(1, 0.1, ""), (2, 0.2, 0.05), (3, 0.3, ""), (4, 0.4, 0.15)]])
+    run = stats.read_log(str(log))
+    assert np.isnan(run["success_rate_flat_acting"][[0, 2]]).all() and run["code_sha256"][0] == "123456789012"
+    assert np.isclose(stats.final_scores([run], "success_rate_flat_acting")[0], 0.1)  # epochs 2-4: 0.05, 0.15
+    assert np.isclose(stats.final_scores([run])[0], 0.3)
