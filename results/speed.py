@@ -75,6 +75,20 @@ def plain_update(agent: mhrl.Agent, batch: dict, triplets: dict) -> dict:
             "planner_loss": (-objective.mean()).detach(), "worker_loss": l_worker.detach()}
 
 
+def gemm_gflops(dtype: torch.dtype, n: int = 4096, repeats: int = 5) -> float:
+    """The machine's plain matrix-product rate: the best of `repeats` (n x n) @ (n x n) products."""
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    a @ b  # warm-up: the library picks its kernel and allocates
+    best = min(timed(lambda: a @ b) for _ in range(repeats))
+    return 2 * n ** 3 / best / 1e9
+
+
+def timed(run) -> float:
+    tick = time.perf_counter()
+    run()
+    return time.perf_counter() - tick
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, default=2)
@@ -157,11 +171,19 @@ def main() -> None:
             tick = time.perf_counter()
             run(data)
             seconds[label].append(time.perf_counter() - tick)
+    # The share of the machine that an update reaches: against a large plain product of its own dtype.
+    peak = {"fp32": gemm_gflops(torch.float32)}
+    if mhrl.cpu_has_amx_bf16():  # without AMX, bf16 products are emulated: no peak worth comparing with
+        peak["bf16"] = gemm_gflops(torch.bfloat16)
+    print(f"plain 4096 x 4096 matrix product, {args.threads} torch threads: "
+          + ", ".join(f"{dtype} {rate:.0f} GFLOPS" for dtype, rate in peak.items()))
     print(f"hierarchical update, batch {settings.batch_size}, {args.threads} torch threads, "
           f"median of {args.repeats}:")
     for label, _ in variants:
         ms = 1000 * float(np.median(seconds[label][2:] or seconds[label]))
-        print(f"  {label:18s}  {flops[label]:6.2f} GFLOP  {ms:7.1f} ms  {flops[label] / ms * 1000:6.1f} GFLOPS")
+        rate, dtype = flops[label] / ms * 1000, "bf16" if "bf16" in label else "fp32"
+        share = f"  {100 * rate / peak[dtype]:4.1f}% of the {dtype} product's rate" if dtype in peak else ""
+        print(f"  {label:18s}  {flops[label]:6.2f} GFLOP  {ms:7.1f} ms  {rate:6.1f} GFLOPS{share}")
 
 
 if __name__ == "__main__":
