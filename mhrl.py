@@ -77,8 +77,8 @@ class Settings:
     updates: int = setting(40, "gradient updates per cycle")
     batch_size: int = setting(1024, "transitions per minibatch, and regulariser triplets per minibatch")
     eval_episodes: int = setting(100, "deterministic evaluation episodes after each epoch")
-    flat_acting_every: int = setting(5, "hier: every this many epochs and at the last (--epochs) one, evaluate "
-                                     "again on the same episodes acting flat, a = pi_ll(s, g) (the log's "
+    flat_acting_every: int = setting(5, "hier: at every epoch that is a multiple of this, evaluate again on the "
+                                     "same episodes acting flat, a = pi_ll(s, g) (the log's "
                                      "success_rate_flat_acting; 0: never)")
     # Optimisation
     lr: float = setting(1e-3, "Adam learning rate of critic, worker, planner and decoder")
@@ -887,7 +887,7 @@ class Trainer:
         """The epoch's success rate and, for the hierarchical agent, what its planner contributes:
         the same evaluation episodes (same seeds) acted flat, a = pi_ll(s, g), and the diagnostics
         of `planner_diagnostics` on the states the planner acted from. The flat-acting evaluation runs
-        every s.flat_acting_every epochs and at the last; its column is empty at the others."""
+        at epochs that are multiples of s.flat_acting_every; its column is empty at the others."""
         s = self.s
         seed = [s.seed, self.epoch, 1]  # evaluation never moves self.rng
         episodes: list[dict] = []
@@ -895,8 +895,9 @@ class Trainer:
                                            np.random.default_rng(seed), episodes)}
         result.update(dict.fromkeys(["success_rate_flat_acting", "bound_gap", "subgoal_to_goal", "subgoal_to_achieved"]))
         if self.agent.hierarchical and s.eval_episodes:
-            epoch = self.epoch + 1  # the epoch being evaluated
-            if s.flat_acting_every and (epoch % s.flat_acting_every == 0 or epoch == s.epochs):
+            # Not at the last epoch as such: a resume may change --epochs, and its rows must be the ones
+            # the uninterrupted run logs.
+            if s.flat_acting_every and (self.epoch + 1) % s.flat_acting_every == 0:
                 with acting_flat(self.agent):  # a second evaluation as long as the first: not every epoch
                     result["success_rate_flat_acting"] = evaluate(self.agent, self.eval_envs, self.info,
                                                                   s.eval_episodes, np.random.default_rng(seed))

@@ -1138,16 +1138,16 @@ def finished_run(tmp_path_factory):
     return checkpoint, log
 
 
-def test_the_flat_acting_evaluation_runs_every_k_epochs_and_at_the_last_and_changes_nothing_else(tmp_path, capsys):
-    """--flat-acting-every K: success_rate_flat_acting at epochs K, 2K, ... and the last, empty at the
-    others, and the same value where it runs as with K = 1; every other number is the same (fp32)."""
+def test_the_flat_acting_evaluation_runs_every_k_epochs_and_changes_nothing_else(tmp_path, capsys):
+    """--flat-acting-every K: success_rate_flat_acting at epochs K, 2K, ..., empty at the others, and
+    the same value where it runs as with K = 1; every other number is the same (fp32)."""
     rows = {}
     for every in ["1", "2"]:
         log = tmp_path / f"every{every}.csv"
         assert run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--epochs", "3", "--precision", "fp32",
                                  "--vector", "sync", "--flat-acting-every", every, "--log", str(log)])[0] == 0
         rows[every] = read_csv(log)
-    assert [r["success_rate_flat_acting"] != "" for r in rows["2"]] == [False, True, True]  # epochs 2 and 3 (last)
+    assert [r["success_rate_flat_acting"] != "" for r in rows["2"]] == [False, True, False]  # epoch 2 only
     assert [r["flat_acting_every"] for r in rows["2"]] == ["2"] * 3
     for every_epoch, some_epochs in zip(rows["1"], rows["2"]):
         for key, value in every_epoch.items():
@@ -1161,7 +1161,7 @@ def test_the_log_has_the_planners_diagnostics_for_hier_and_leaves_them_empty_for
     for agent in ["hier", "flat"]:
         log = tmp_path / f"{agent}.csv"
         rc, _, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--agent", agent, "--epochs", "1",
-                                     *TINY, "--log", str(log)])
+                                     *TINY, "--flat-acting-every", "1", "--log", str(log)])
         assert rc == 0
         row = read_csv(log)[0]
         diagnostics = ["success_rate_flat_acting", "bound_gap", "subgoal_to_goal", "subgoal_to_achieved"]
