@@ -10,6 +10,12 @@ seed of the method reached). Aggregate over seeds: the interquartile mean (rliab
 improvement P(X > Y) with its own 95% interval (`probability_of_improvement`).
 
 Verdicts: the rule stated in results/README.md ("The verdict rule"), implemented by `verdict`.
+
+Provenance (results/README.md, "Provenance"): every comparison, and every aggregate over runs, takes
+runs of one code only, by `code_class`: their logs' code_sha256 values must be one hash or hashes that
+results/equivalences.txt lists as computing the same numbers. Otherwise the verdict is "refused",
+naming two hashes. Logs older than the code_sha256 column are a class of their own, "unrecorded":
+their comparisons are computed and marked †.
 """
 from __future__ import annotations
 
@@ -18,6 +24,7 @@ import csv
 import dataclasses
 import glob
 import os
+import re
 import signal
 import warnings
 
@@ -113,6 +120,72 @@ def experiment_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
         return {}
     length = min(common_length(runs) for runs in logs.values())
     return {m: [{k: v[:length] for k, v in run.items()} for run in runs] for m, runs in logs.items()}
+
+
+# --- Provenance: which code made a run -----------------------------------------------------------
+EQUIVALENCES = os.path.join(RESULTS, "equivalences.txt")
+UNRECORDED = "unrecorded"  # the code of a log (or of rows) older than the code_sha256 column
+UNRECORDED_MARK = " †"
+UNRECORDED_NOTE = ("† Logs older than the provenance column: which code made them is not recorded "
+                   "(results/README.md, \"Provenance\").")
+
+
+class DifferentCode(Exception):
+    """Runs of two codes that no listed equivalence joins: stats.py neither compares nor pools them."""
+    def __init__(self, code_a: str, code_b: str):
+        super().__init__(f"refused: runs of different code ({code_a} vs {code_b})")
+
+
+def read_equivalences(path: str = EQUIVALENCES) -> dict[str, str]:
+    """Hash -> a representative of its class of equivalent code. Each line of the file lists two hashes
+    (code_sha256, 12 hex digits) and the command whose output shows that they compute the same
+    numbers; equivalence is transitive (union-find over the listed pairs). `#` starts a comment line."""
+    parent: dict[str, str] = {}
+
+    def root(code: str) -> str:
+        while parent.setdefault(code, code) != code:
+            code = parent[code]
+        return code
+    with open(path) as file:
+        for number, line in enumerate(file, 1):
+            words = line.split()
+            if not words or words[0].startswith("#"):
+                continue
+            if len(words) < 3 or not all(re.fullmatch("[0-9a-f]{12}", code) for code in words[:2]):
+                raise SystemExit(f"{path}:{number}: an equivalence is two 12-digit code_sha256 hashes "
+                                 "and the command whose output shows it")
+            parent[root(words[0])] = root(words[1])
+    return {code: root(code) for code in parent}
+
+
+def run_code(run: dict[str, np.ndarray]) -> set[str]:
+    """The code_sha256 values of a run's rows (a run resumed under another mhrl.py has several);
+    UNRECORDED for a log, or rows, older than the column."""
+    return {code or UNRECORDED for code in run.get("code_sha256", [UNRECORDED])}
+
+
+def code_class(runs: list[dict[str, np.ndarray]], equivalences: str = EQUIVALENCES) -> str:
+    """The one class of code that made every row of these runs: a representative hash, or UNRECORDED
+    (logs older than the provenance column are a class of their own). Raises DifferentCode, naming
+    a hash of each of two classes, when the runs' code lies in more than one."""
+    classes = read_equivalences(equivalences)
+    found = {}  # class -> the first hash of it among the runs
+    for code in sorted(set().union(*map(run_code, runs))):
+        found.setdefault(classes.get(code, code), code)
+    if len(found) > 1:
+        raise DifferentCode(*list(found.values())[:2])
+    return next(iter(found))
+
+
+def mark(runs: list[dict[str, np.ndarray]], equivalences: str = EQUIVALENCES) -> str:
+    """The mark of a comparison or aggregate over these runs: UNRECORDED_MARK for logs older than the
+    provenance column, nothing for runs of one recorded code; raises DifferentCode as code_class does."""
+    return UNRECORDED_MARK if code_class(runs, equivalences) == UNRECORDED else ""
+
+
+def with_note(table: list[str]) -> list[str]:
+    """A table and, if a row carries UNRECORDED_MARK, the note that says what it means."""
+    return table + ["", UNRECORDED_NOTE] if any(UNRECORDED_MARK in row for row in table) else table
 
 
 def label(method: str) -> str:
@@ -294,40 +367,48 @@ def fmt(point: float, low: float, high: float) -> str:
     return f"{point:.3f} [{low:.3f}, {high:.3f}]"
 
 
-def claims_table() -> list[str]:
+def claims_table(equivalences: str = EQUIVALENCES) -> list[str]:
     lines = ["| claim (paper) | comparison (score) | X: IQM [95% CI] | Y: IQM [95% CI] | P(X > Y) [95% CI] | verdict |",
              "|---|---|---|---|---|---|"]
     for claim in CLAIMS:
         for i, c in enumerate(claim.comparisons):
-            env = budget(c.experiment)
-            seeds = {m: len(method_logs(os.path.join(RESULTS, c.experiment)).get(m, []))
-                     for m in {c.x, c.y} - {"chance"}}
+            logs = experiment_logs(os.path.join(RESULTS, c.experiment))
+            names = [side(c.experiment, m, c.score)[0] if m == "chance" else label(m) for m in (c.x, c.y)]
+            row = f"| {claim.text if i == 0 else '〃'} | {budget(c.experiment)}: {names[0]} {c.relation} {names[1]} ({c.score}) |"
+            seeds = {m: len(logs.get(m, [])) for m in {c.x, c.y} - {"chance"}}
             if min(seeds.values()) < SEEDS_FOR_A_VERDICT:  # a study still running: no interval yet
-                have = [side(c.experiment, m, c.score)[0] if m == "chance" else
-                        f"{label(m)}: {seeds[m]} of {SEEDS_FOR_A_VERDICT} seeds finished" for m in (c.x, c.y)]
-                lines.append(f"| {claim.text if i == 0 else '〃'} | {env}: {label(c.x)} {c.relation} {label(c.y)} "
-                             f"({c.score}) | {have[0]} | {have[1]} | — | **pending** |")
+                have = [names[k] if m == "chance" else f"{label(m)}: {seeds[m]} of {SEEDS_FOR_A_VERDICT} seeds finished"
+                        for k, m in enumerate((c.x, c.y))]
+                lines.append(f"{row} {have[0]} | {have[1]} | — | **pending** |")
                 continue
-            x_name, x_scores, x = side(c.experiment, c.x, c.score)
-            y_name, y_scores, y = side(c.experiment, c.y, c.score)
+            try:
+                marked = mark([run for m in seeds for run in logs[m]], equivalences)
+            except DifferentCode as refusal:
+                lines.append(f"{row} — | — | — | **{refusal}** |")
+                continue
+            _, x_scores, x = side(c.experiment, c.x, c.score)
+            _, y_scores, y = side(c.experiment, c.y, c.score)
             p = fmt(*improvement_probability(x_scores, y_scores)) if y_scores is not None else "—"
-            lines.append(f"| {claim.text if i == 0 else '〃'} | {env}: {x_name} {c.relation} {y_name} ({c.score}) | "
-                         f"{fmt(*x)} | {fmt(*y)} | {p} | **{verdict(c.relation, x[1:], y[1:])}** |")
-    return lines
+            lines.append(f"{row} {fmt(*x)} | {fmt(*y)} | {p} | **{verdict(c.relation, x[1:], y[1:])}**{marked} |")
+    return with_note(lines)
 
 
 # --- Per-experiment tables and per-seed details --------------------------------------------------
-def experiment_table(folder: str) -> list[str]:
+def experiment_table(folder: str, equivalences: str = EQUIVALENCES) -> list[str]:
     lines = [f"| method | seeds | env steps | updates | wall minutes per run | final success per seed "
              f"(last {LAST_EPOCHS} epochs) | IQM [95% CI] |", "|---|---|---|---|---|---|---|"]
     for method, runs in experiment_logs(folder).items():
         length = common_length(runs)
         scores = final_scores(runs)
         minutes = np.mean([run["wall_seconds"][length - 1] for run in runs]) / 60
+        try:
+            aggregate = interval_or_pending(scores) + mark(runs, equivalences)
+        except DifferentCode as refusal:
+            aggregate = str(refusal)
         lines.append(f"| {label(method)} (`{method}`) | {len(runs)} | {int(runs[0]['env_steps'][length - 1]):,} | "
                      f"{int(runs[0]['updates'][length - 1]):,} | {minutes:.1f} | "
-                     f"{', '.join(f'{s:.3f}' for s in scores)} | {interval_or_pending(scores)} |")
-    return lines
+                     f"{', '.join(f'{s:.3f}' for s in scores)} | {aggregate} |")
+    return with_note(lines)
 
 
 def interval_or_pending(scores: np.ndarray) -> str:
@@ -337,8 +418,8 @@ def interval_or_pending(scores: np.ndarray) -> str:
 
 
 def experiment_details(folder: str) -> list[str]:
-    """Per seed: first epoch with any success, evaluations with any success, the planner's excess and
-    the precision of the matrix products."""
+    """Per seed: first epoch with any success, evaluations with any success, the planner's excess, the
+    precision of the matrix products and the code that made it."""
     lines = []
     for method, runs in experiment_logs(folder).items():
         first = [str(int(np.argmax(run["success_rate"] > 0)) + 1) if (run["success_rate"] > 0).any() else "none"
@@ -352,6 +433,8 @@ def experiment_details(folder: str) -> list[str]:
             text += f"; worker_loss − planner_loss over the last {LAST_EPOCHS} epochs {excess} (planner_loss {planner})"
         if "precision" in runs[0]:  # logs since the matrix-engine issue; a run keeps one precision throughout
             text += f"; precision {', '.join('/'.join(sorted(set(run['precision']))) for run in runs)}"
+        if any("code_sha256" in run for run in runs):  # logs since the provenance column
+            text += f"; code {', '.join('/'.join(sorted(run_code(run))) for run in runs)}"
         lines.append(text)
     return lines
 
@@ -359,7 +442,7 @@ def experiment_details(folder: str) -> list[str]:
 PLANNER_COLUMNS = ["success_rate_flat_acting", "bound_gap", "subgoal_to_goal", "subgoal_to_achieved"]
 
 
-def planner_table(folder: str) -> list[str]:
+def planner_table(folder: str, equivalences: str = EQUIVALENCES) -> list[str]:
     """What the planner does, for hierarchical runs that log its diagnostics (runs from 2026-12-14 on):
     success with the planner against the same agent acting flat on the same evaluation episodes, the
     gap of Eq. (9), the action penalty (the part of worker_loss that is not -Q), and where the decoded
@@ -372,11 +455,16 @@ def planner_table(folder: str) -> list[str]:
         planned, flat_acting = final_scores(runs), final_scores(runs, "success_rate_flat_acting")
         per_seed = {c: ", ".join(f"{v:.3f}" for v in final_scores(runs, c))
                     for c in PLANNER_COLUMNS + ["action_penalty"]}
-        rule = (verdict(">", iqm_interval(planned)[1:], iqm_interval(flat_acting)[1:])
-                if len(runs) >= SEEDS_FOR_A_VERDICT else "pending")
+        try:
+            marked = mark(runs, equivalences)
+            rule = (verdict(">", iqm_interval(planned)[1:], iqm_interval(flat_acting)[1:])
+                    if len(runs) >= SEEDS_FOR_A_VERDICT else "pending")
+            pooled = [interval_or_pending(planned), interval_or_pending(flat_acting), rule + marked]
+        except DifferentCode as refusal:
+            pooled = ["—", "—", str(refusal)]
         lowest_gap = ", ".join(f"{run['bound_gap'].min():.4f}" for run in runs)  # Eq. (9): never below 0
-        lines.append(f"| {label(method)} | {interval_or_pending(planned)} | {interval_or_pending(flat_acting)} | "
-                     f"{rule} | {per_seed['bound_gap']} | {lowest_gap} | {per_seed['action_penalty']} | "
+        lines.append(f"| {label(method)} | {' | '.join(pooled)} | "
+                     f"{per_seed['bound_gap']} | {lowest_gap} | {per_seed['action_penalty']} | "
                      f"{per_seed['subgoal_to_goal']} | {per_seed['subgoal_to_achieved']} |")
     if not lines:
         return []
@@ -384,7 +472,7 @@ def planner_table(folder: str) -> list[str]:
             "(a = π_ll(s, g)): IQM [95% CI] | planner > acting flat | bound_gap per seed | "
             "lowest bound_gap at any epoch | action_penalty per seed | subgoal to goal per seed | "
             "subgoal to achieved per seed |",
-            "|---|---|---|---|---|---|---|---|---|"] + lines
+            "|---|---|---|---|---|---|---|---|---|"] + with_note(lines)
 
 
 def main() -> None:
@@ -392,7 +480,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--last-epochs", type=int, default=LAST_EPOCHS,
                         help=f"epochs at the end of each run that its final score averages [{LAST_EPOCHS}]")
-    LAST_EPOCHS = parser.parse_args().last_epochs
+    parser.add_argument("--equivalences", default=EQUIVALENCES,
+                        help="the file of hashes of code that computes the same numbers [results/equivalences.txt]")
+    args = parser.parse_args()
+    LAST_EPOCHS = args.last_epochs
     for folder in sorted(glob.glob(os.path.join(RESULTS, "exp*_*"))):
         if not os.path.isdir(folder):
             continue
@@ -403,14 +494,14 @@ def main() -> None:
             print(f"Still running: {done} of its {planned} runs have finished; only those are scored.\n")
         if not done:
             continue
-        print("\n".join(experiment_table(folder)) + "\n")
+        print("\n".join(experiment_table(folder, args.equivalences)) + "\n")
         print("\n".join(experiment_details(folder)) + "\n")
-        planner = planner_table(folder)
+        planner = planner_table(folder, args.equivalences)
         if planner:
             print(f"What the planner does (last {LAST_EPOCHS} scored epochs):\n")
             print("\n".join(planner) + "\n")
     print(f"## The claims (bootstrap: {REPS} resamples, seed {SEED})\n")
-    print("\n".join(claims_table()))
+    print("\n".join(claims_table(args.equivalences)))
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ import os
 import sys
 
 import numpy as np
+import pytest
 
 import jobs
 import stats
@@ -53,38 +54,131 @@ def test_every_method_a_claim_compares_has_committed_logs_and_every_experiment_a
                     assert len(runs) == 3 and stats.common_length(runs) >= stats.LAST_EPOCHS
 
 
-def test_a_log_whose_job_has_not_finished_is_not_scored_and_its_comparisons_are_pending(tmp_path, monkeypatch):
+@pytest.fixture
+def study(tmp_path, monkeypatch):
+    """An experiment tmp_path/exp whose jobs file plans methods flat and hier, 3 seeds of 3 epochs each,
+    and the function that writes one of its logs with mhrl.write_csv, as a run does. The claims are
+    "hier > flat" and "flat > chance" (FetchPush: 0.055)."""
     monkeypatch.setattr(jobs, "RESULTS", str(tmp_path))
     monkeypatch.setattr(stats, "RESULTS", str(tmp_path))
+    monkeypatch.setattr(stats, "REPS", 100)  # the made-up scores' verdicts do not depend on the resamples
+    monkeypatch.setattr(stats, "CLAIMS", [stats.Claim("hier beats flat", [
+        stats.Comparison("exp", "hier", ">", "flat"), stats.Comparison("exp", "flat", ">", "chance")])])
     jobs.results_jobs.cache_clear()
     lines = [f"exp/{m}/seed{k}.csv --env FetchPush-v4 --epochs 3 --seed {k}" for m in ("flat", "hier") for k in range(3)]
     (tmp_path / "jobs_exp.txt").write_text("# a study\n" + "\n".join(lines) + "\n")
 
-    def write_log(method: str, seed: int, epochs: int, success: float) -> None:
-        mhrl.write_csv(tmp_path / "exp" / method / f"seed{seed}.csv",
-                       [{"epoch": e, "env_steps": e * 50000, "success_rate": success, "wall_seconds": e * 60.0}
-                        for e in range(1, epochs + 1)])
+    def write_log(method: str, seed: int, success: float, code: str | list | None, epochs: int = 3) -> None:
+        """code: the code_sha256 of every row, or of each row (a run resumed under other code; "" for
+        rows older than the column), or None for a log older than the column. A hier log has the
+        planner's diagnostics, the agent acting flat scoring half its success."""
+        codes = code if isinstance(code, list) else [code] * epochs
+        rows = [{"epoch": e, "env_steps": e * 50000, "success_rate": success, "wall_seconds": e * 60.0,
+                 "updates": e * 100}
+                | ({"code_sha256": codes[e - 1]} if code is not None else {})
+                | ({"success_rate_flat_acting": success / 2, "bound_gap": 0.01, "action_penalty": 0.03,
+                    "subgoal_to_goal": 1.0, "subgoal_to_achieved": 0.5} if method == "hier" else {})
+                for e in range(1, epochs + 1)]
+        mhrl.write_csv(tmp_path / "exp" / method / f"seed{seed}.csv", rows)
+    yield write_log
+    jobs.results_jobs.cache_clear()
+
+
+A, B, C, D = "aaaaaaaaaaaa", "bbbbbbbbbbbb", "cccccccccccc", "0123456789ab"
+
+
+def equivalences(tmp_path, *pairs: str) -> str:
+    """An equivalences file listing these pairs ("HASH HASH"), with a comment and a blank line."""
+    path = tmp_path / "equivalences.txt"
+    path.write_text("# made up\n\n" + "".join(f"{pair} python mhrl.py --seed 0 --precision fp32\n" for pair in pairs))
+    return str(path)
+
+
+def test_a_log_whose_job_has_not_finished_is_not_scored_and_its_comparisons_are_pending(study, tmp_path):
     for seed in range(3):
-        write_log("flat", seed, 3, 0.1)
-    write_log("hier", 0, 3, 0.5)
-    write_log("hier", 1, 2, 0.9)  # still running: 2 of its 3 epochs
-    try:
-        folder = str(tmp_path / "exp")
-        logs = stats.method_logs(folder)
-        assert [len(logs[m]) for m in ("flat", "hier")] == [3, 1]
-        assert stats.progress(folder) == (4, 6)
-        # The finished flat runs are not cut to the unfinished run's 2 epochs.
-        assert stats.common_length(stats.experiment_logs(folder)["flat"]) == 3
-        monkeypatch.setattr(stats, "CLAIMS", [stats.Claim("hier beats flat", [
-            stats.Comparison("exp", "hier", ">", "flat"), stats.Comparison("exp", "flat", ">", "chance")])])
-        table = stats.claims_table()
-        assert table[2].endswith("| — | **pending** |") and "1 of 3 seeds finished" in table[2]
-        assert table[3].endswith("| **holds** |")  # 0.1 against chance 0.055, three seeds
-        write_log("hier", 1, 3, 0.9)
-        write_log("hier", 2, 3, 0.7)
-        assert stats.claims_table()[2].endswith("| **holds** |")
-    finally:
-        jobs.results_jobs.cache_clear()
+        study("flat", seed, 0.1, A)
+    study("hier", 0, 0.5, A)
+    study("hier", 1, 0.9, A, epochs=2)  # still running: 2 of its 3 epochs
+    folder = str(tmp_path / "exp")
+    logs = stats.method_logs(folder)
+    assert [len(logs[m]) for m in ("flat", "hier")] == [3, 1]
+    assert stats.progress(folder) == (4, 6)
+    # The finished flat runs are not cut to the unfinished run's 2 epochs.
+    assert stats.common_length(stats.experiment_logs(folder)["flat"]) == 3
+    table = stats.claims_table(equivalences(tmp_path))
+    assert table[2].endswith("| — | **pending** |") and "1 of 3 seeds finished" in table[2]
+    assert table[3].endswith("| **holds** |")  # 0.1 against chance 0.055, three seeds
+    study("hier", 1, 0.9, A)
+    study("hier", 2, 0.7, A)
+    assert stats.claims_table(equivalences(tmp_path))[2].endswith("| **holds** |")
+
+
+def test_methods_of_different_unlisted_code_are_not_compared_and_the_refusal_names_both(study, tmp_path):
+    for seed in range(3):
+        study("flat", seed, 0.1, A)
+        study("hier", seed, 0.5, B)
+    table = stats.claims_table(equivalences(tmp_path, f"{A} {C}"))
+    assert table[2].endswith(f"| — | — | — | **refused: runs of different code ({A} vs {B})** |")
+    assert table[3].endswith("| **holds** |")  # flat against chance: one code
+
+
+def test_methods_of_code_listed_as_equivalent_are_compared(study, tmp_path):
+    for seed in range(3):
+        study("flat", seed, 0.1, A)
+        study("hier", seed, 0.5, B)
+    assert stats.claims_table(equivalences(tmp_path, f"{B} {A}"))[2].endswith("| 1.000 [1.000, 1.000] | **holds** |")
+
+
+def test_equivalence_is_transitive_and_joins_only_what_a_chain_of_lines_joins(study, tmp_path):
+    for seed in range(3):
+        study("flat", seed, 0.1, A)
+        study("hier", seed, 0.5, C)
+    assert stats.claims_table(equivalences(tmp_path, f"{A} {B}", f"{B} {C}"))[2].endswith("| **holds** |")
+    assert "refused" in stats.claims_table(equivalences(tmp_path, f"{A} {B}", f"{C} {D}"))[2]
+    classes = stats.read_equivalences(equivalences(tmp_path, f"{A} {B}", f"{D} {C}", f"{B} {C}"))
+    assert classes[A] == classes[B] == classes[C] == classes[D]
+
+
+def test_a_run_resumed_under_equivalent_code_counts_as_one_code_and_under_other_code_is_refused(study, tmp_path):
+    for seed in range(3):
+        study("flat", seed, 0.1, A)
+        study("hier", seed, 0.5, [A, A, B] if seed == 1 else A)
+    folder = str(tmp_path / "exp")
+    listed = equivalences(tmp_path, f"{A} {B}")
+    assert stats.claims_table(listed)[2].endswith("| **holds** |")
+    assert stats.planner_table(folder, listed)[2].split(" | ")[3] == "holds"  # 0.5 with the planner, 0.25 flat
+    unlisted = equivalences(tmp_path)
+    refusal = f"refused: runs of different code ({A} vs {B})"
+    assert stats.claims_table(unlisted)[2].endswith(f"**{refusal}** |")
+    assert stats.experiment_table(folder, unlisted)[3].endswith(f"| {refusal} |")  # hier's IQM pools its seeds
+    assert stats.planner_table(folder, unlisted)[2].split(" | ")[1:4] == ["—", "—", refusal]
+    assert "code aaaaaaaaaaaa, aaaaaaaaaaaa/bbbbbbbbbbbb, aaaaaaaaaaaa" in stats.experiment_details(folder)[1]
+
+
+def test_logs_older_than_the_provenance_column_are_compared_among_themselves_and_marked(study, tmp_path):
+    for seed in range(3):
+        study("flat", seed, 0.1, None)
+        study("hier", seed, 0.5, None)
+    folder, listed = str(tmp_path / "exp"), equivalences(tmp_path)
+    table = stats.claims_table(listed)
+    assert table[2].endswith("| **holds** † |") and table[3].endswith("| **holds** † |")
+    assert table[-1] == stats.UNRECORDED_NOTE and "not recorded" in stats.UNRECORDED_NOTE
+    assert stats.experiment_table(folder, listed)[2].endswith("| 0.100 [0.100, 0.100] † |")
+    assert stats.planner_table(folder, listed)[2].split(" | ")[3] == "holds †"
+    # ... but not with runs whose code is recorded, nor with rows written before the column in a log that has it.
+    study("hier", 2, 0.5, B)
+    assert stats.claims_table(listed)[2].endswith(f"**refused: runs of different code ({B} vs unrecorded)** |")
+    study("hier", 2, 0.5, ["", "", B])
+    assert stats.claims_table(listed)[2].endswith(f"**refused: runs of different code ({B} vs unrecorded)** |")
+
+
+def test_an_equivalence_needs_two_hashes_and_its_command(tmp_path):
+    path = tmp_path / "equivalences.txt"
+    for line in [f"{A} {B}", f"{A} bbbb python mhrl.py", f"{A} {B.upper()} python mhrl.py"]:
+        path.write_text(f"# header\n\n{line}\n")
+        with pytest.raises(SystemExit, match="two 12-digit code_sha256 hashes"):
+            stats.read_equivalences(str(path))
+    assert stats.read_equivalences(stats.EQUIVALENCES) is not None  # the committed file parses
 
 
 def test_an_empty_entry_is_nan_a_hash_stays_text_and_scores_skip_the_epochs_a_column_is_empty(tmp_path):
