@@ -29,6 +29,8 @@ import dataclasses
 import fcntl
 import functools
 import hashlib
+import io
+import logging
 import math
 import multiprocessing
 import os
@@ -50,8 +52,8 @@ import torch.nn.functional as F
 # Settings: the authors' defaults (reference-implementation.md). The command line is built from
 # this dataclass, one flag per field, its help the field's description.
 # ==================================================================================================
-def setting(default, help: str, choices=None):
-    return field(default=default, metadata={"help": help, "choices": choices})
+def setting(default, help: str, choices=None, nargs=None):
+    return field(default=default, metadata={"help": help, "choices": choices, "nargs": nargs})
 
 
 @dataclass
@@ -120,6 +122,9 @@ class Settings:
     resume: str = setting("", "continue the run saved in this checkpoint")
     benchmark: str = setting("", "comma-separated env ids: time one epoch of each at these settings and print "
                              "the collect/update/eval split, steps/s, updates/s, GFLOP per update and GFLOPS")
+    export_worker: tuple = setting((), "CKPT OUT: write the worker of checkpoint CKPT alone to the ONNX file OUT, "
+                                   "normalisers folded in (raw observation and goal in, raw action out), and time "
+                                   "it; needs onnx, onnxscript and onnxruntime (results/requirements.txt)", nargs=2)
 
     @property
     def lam(self) -> float:
@@ -298,9 +303,10 @@ class ConcatCritic(LatentCritic):
 
 
 # --- Worker pi_ll(s, g) ---------------------------------------------------------------------------
-def quadrant_of(raw_state: np.ndarray) -> np.ndarray:
-    """Quadrant 0-3 of each state by the sign of its (x, y) position: (x >= 0) + 2 (y >= 0)."""
-    return (raw_state[..., 0] >= 0).astype(np.int64) + 2 * (raw_state[..., 1] >= 0).astype(np.int64)
+def quadrant_of(raw_state):
+    """Quadrant 0-3 of each state by the sign of its (x, y) position: (x >= 0) + 2 (y >= 0), as int64;
+    raw_state (..., S) is a numpy array or a torch tensor (the exported worker routes inside)."""
+    return (raw_state[..., 0] >= 0) * 1 + (raw_state[..., 1] >= 0) * 2
 
 
 class Worker(nn.Module):
@@ -1390,7 +1396,7 @@ def has_type(value, type_name: str) -> bool:
         return type_name == "bool" and isinstance(value, bool)
     if type_name == "Optional[float]" and value is None:
         return True
-    return isinstance(value, {"int": int, "str": str}.get(type_name, (int, float)))
+    return isinstance(value, {"int": int, "str": str, "tuple": (tuple, list)}.get(type_name, (int, float)))
 
 
 def settings_from_checkpoint(state: dict) -> Settings:
@@ -1764,7 +1770,8 @@ def check_settings(s: Settings) -> None:
         raise UsageError("--reg > 0 needs --agent hier: the flat baseline has no regulariser")
 
 
-METAVARS = {"env": "ID", "log": "PATH", "save": "PATH", "eval": "PATH", "resume": "PATH", "benchmark": "IDS"}
+METAVARS = {"env": "ID", "log": "PATH", "save": "PATH", "eval": "PATH", "resume": "PATH", "benchmark": "IDS",
+            "export_worker": ("CKPT", "OUT")}
 
 
 def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
@@ -1775,10 +1782,14 @@ def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
                                      formatter_class=lambda prog: argparse.HelpFormatter(prog, max_help_position=38, width=200))
     for f in dataclasses.fields(Settings):
         flag = "--" + f.name.replace("_", "-")
-        default = "" if f.default in ("", None) or f.default is False else f" [{f.default}]"
+        default = "" if f.default in ("", None, ()) or f.default is False else f" [{f.default}]"
         if str(f.type) == "bool":  # a switch: --overwrite, not --overwrite true
             parser.add_argument(flag, dest=f.name, action="store_true", default=argparse.SUPPRESS,
                                 help=f.metadata["help"] + default)
+            continue
+        if f.metadata["nargs"]:  # --export-worker CKPT OUT
+            parser.add_argument(flag, dest=f.name, nargs=f.metadata["nargs"], default=argparse.SUPPRESS,
+                                help=f.metadata["help"], metavar=METAVARS[f.name])
             continue
         kind = {"int": int, "float": float, "str": str, "Optional[float]": float}[str(f.type)]
         # SUPPRESS: a flag not on the command line leaves no attribute, so the namespace is what was given.
@@ -1791,7 +1802,7 @@ def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
         raise UsageError(message)
 
     parser.error = error  # one line, not argparse's usage dump
-    given = vars(parser.parse_args(argv))
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(parser.parse_args(argv)).items()}
     return Settings(**given), set(given)
 
 
@@ -1804,6 +1815,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                 settings = apply_preset(settings, given)
             check_settings(settings)
             torch.set_num_threads(update_threads(settings))
+            if settings.export_worker:
+                return export_worker(*settings.export_worker)
             if settings.eval:
                 return evaluate_checkpoint(settings, given)
             if settings.benchmark:
@@ -1877,6 +1890,96 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
     epoch = state["training"]["epoch"]
     print(f"{saved.env} {saved.agent} agent, {saved.worker} worker, epoch {epoch}: "
           f"success rate {success:.3f} over {saved.eval_episodes} episodes")
+    return 0
+
+
+# ==================================================================================================
+# Export: the worker alone, as an edge device runs it (the paper's split: the planner, decoder and
+# critic stay elsewhere). ONNX, read by onnxruntime and most device runtimes.
+# ==================================================================================================
+class StandaloneWorker(nn.Module):
+    """pi_ll as a device runs it: raw observation (B, S) and raw goal (B, G) in, raw action (B, A) out,
+    with the normalisers as constants and the quadrant ensemble's routing inside. The same numbers as
+    the agent's worker on normalised inputs, scaled by max_action (Agent.act without noise, flat)."""
+
+    def __init__(self, agent: Agent):
+        super().__init__()
+        self.worker, self.state_norm, self.goal_norm = copy.deepcopy(agent.worker), agent.state_norm, agent.goal_norm
+        self.routes, self.max_action = agent.s.worker == "quadrants", agent.info.max_action
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        quadrant = quadrant_of(observation) if self.routes else None
+        return self.worker(self.state_norm(observation), self.goal_norm(goal), quadrant) * self.max_action
+
+
+def seconds_per_call(call: Callable[[], object], repeats: int = 300) -> float:
+    """The median time of one call, after a few to warm up."""
+    for _ in range(10):
+        call()
+    times = []
+    for _ in range(repeats):
+        tick = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - tick)
+    return float(np.median(times))
+
+
+def export_worker(checkpoint: str, out: str) -> int:
+    """--export-worker CKPT OUT: write the checkpoint's worker to OUT (ONNX), check that onnxruntime
+    gives its actions on a real observation, and print its size and the time of one action on one
+    thread beside that of one plan (e2, the N hops, the decoder) that the cloud side computes."""
+    try:
+        import onnx  # noqa: F401  (torch.onnx's exporter needs onnx and onnxscript)
+        import onnxruntime
+        import onnxscript  # noqa: F401
+    except ImportError as error:
+        raise UsageError(f"--export-worker needs onnx, onnxscript and onnxruntime, and {error.name} is missing: "
+                         "pip install -r results/requirements.txt") from None
+    trainer = load_trained(checkpoint, precision="fp32", threads=1)  # a device computes in fp32
+    try:
+        agent, info = trainer.agent, trainer.info
+        device = StandaloneWorker(agent).eval()
+        obs, _ = trainer.env.reset(seed=0)
+        observation, goal = (torch.as_tensor(obs[k][None], dtype=torch.float32) for k in ("observation", "desired_goal"))
+        batch = torch.export.Dim("batch")
+        exporter_log = logging.getLogger("torch.onnx")
+        level, exporter_log.level = exporter_log.level, logging.ERROR  # its notes on ops this model lacks
+        try:
+            with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():  # the exporter's progress
+                warnings.simplefilter("ignore")
+                torch.onnx.export(device, (observation, goal), out, input_names=["observation", "goal"],
+                                  output_names=["action"], dynamic_shapes=({0: batch}, {0: batch}), dynamo=True,
+                                  external_data=False)  # one file: the weights inside
+        except OSError as error:
+            raise UsageError(f"cannot write '{out}' ({describe(error)})") from None
+        finally:
+            exporter_log.setLevel(level)
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = options.inter_op_num_threads = 1
+        session = onnxruntime.InferenceSession(out, options, providers=["CPUExecutionProvider"])
+        feed = {"observation": observation.numpy(), "goal": goal.numpy()}
+        with torch.no_grad(), torch_threads(1):
+            expected = device(observation, goal).numpy()
+            difference = float(np.abs(session.run(None, feed)[0] - expected).max())
+            onnx_seconds = seconds_per_call(lambda: session.run(None, feed))
+            torch_seconds = seconds_per_call(lambda: device(observation, goal))
+            state, goal_n = agent.state_norm(observation), agent.goal_norm(goal)
+            plan_seconds = (seconds_per_call(lambda: refine_waypoints(agent.critic, agent.worker, agent.planner,
+                                                                      agent.decoder, state, goal_n, agent.s.hops,
+                                                                      agent.quadrant(observation.numpy())))
+                            if agent.hierarchical else None)
+    finally:
+        trainer.close()
+    parameters = sum(p.numel() for p in device.worker.parameters())
+    print(f"{out}: the {agent.s.worker} worker of {checkpoint} ({info.env_id}), {parameters} parameters, "
+          f"{os.path.getsize(out) / 1024:.1f} kB")
+    print(f"  inputs: observation (B, {info.state_dim}) and goal (B, {info.goal_dim}), float32 in the env's units; "
+          f"output: action (B, {info.action_dim}) in [-{info.max_action:g}, {info.max_action:g}]")
+    print(f"  onnxruntime against the agent's worker on a real observation: largest difference {difference:.1e}")
+    print(f"  one action, one thread: onnxruntime {1e6 * onnx_seconds:.0f} us, torch {1e6 * torch_seconds:.0f} us"
+          + (f"; one plan in torch (e2, {agent.s.hops} hops, decoder): {1e6 * plan_seconds:.0f} us"
+             if plan_seconds is not None else "; a flat agent has no planner"))
+    print("  a device needs an ONNX runtime (onnxruntime, or any that reads this opset) and this file, nothing else")
     return 0
 
 

@@ -1268,6 +1268,35 @@ def test_every_log_row_and_checkpoint_names_the_code_that_made_it(tmp_path, fini
     assert edited["code_commit"] == "" and edited["code_sha256"] != digest
 
 
+@pytest.mark.parametrize("worker", ["small", "quadrants"])
+def test_the_exported_worker_gives_the_agents_actions_in_onnxruntime_on_real_states(tmp_path, capsys, worker):
+    """--export-worker: raw observation and raw goal in, raw action out, normalisers and the quadrant
+    routing inside, and onnxruntime's actions are the agent's worker's (fp32) to 1e-5 on states of the
+    env from 64 resets, which visit all four quadrants of the maze."""
+    import onnxruntime  # results/requirements.txt, which CI installs
+    checkpoint, exported = tmp_path / "run.pt", tmp_path / "worker.onnx"
+    assert run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--worker", worker, *TINY, "--epochs", "1",
+                             "--save", str(checkpoint)])[0] == 0
+    rc, out, err = run_main(capsys, ["--export-worker", str(checkpoint), str(exported)])
+    assert rc == 0 and "largest difference" in out, err
+    assert sorted(os.listdir(tmp_path)) == ["run.pt", "worker.onnx"]  # one file, its weights inside
+    trainer = mhrl.load_trained(str(checkpoint), precision="fp32")
+    try:
+        resets = [trainer.env.reset(seed=seed)[0] for seed in range(64)]
+        agent = trainer.agent
+        state = np.stack([r["observation"] for r in resets]).astype(np.float32)
+        goal = np.stack([r["desired_goal"] for r in resets]).astype(np.float32)
+        with torch.no_grad():
+            expected = (agent.worker(agent.state_norm(state), agent.goal_norm(goal), agent.quadrant(state))
+                        * trainer.info.max_action).numpy()
+    finally:
+        trainer.close()
+    assert len(set(mhrl.quadrant_of(state).tolist())) == 4
+    session = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
+    got = session.run(None, {"observation": state, "goal": goal})[0]
+    assert got.shape == expected.shape and np.abs(got - expected).max() < 1e-5
+
+
 def test_closing_a_trainer_closes_every_env_it_made_the_probe_env_too():
     """Trainer.close closes the env probe_env built (kept for its compute_reward) as well as the
     vector env; before, the probe env was left open."""
