@@ -1904,7 +1904,7 @@ class StandaloneWorker(nn.Module):
 
     def __init__(self, agent: Agent):
         super().__init__()
-        self.worker, self.state_norm, self.goal_norm = copy.deepcopy(agent.worker), agent.state_norm, agent.goal_norm
+        self.worker, self.state_norm, self.goal_norm = agent.worker, agent.state_norm, agent.goal_norm
         self.routes, self.max_action = agent.s.worker == "quadrants", agent.info.max_action
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:

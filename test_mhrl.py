@@ -1230,7 +1230,11 @@ def test_load_trained_gives_the_checkpoints_agent_with_its_changes_and_restores_
         for name, tensors in state["agent"]["networks"].items():
             for key, value in tensors.items():
                 assert torch.equal(getattr(trainer.agent, name).state_dict()[key], value), (name, key)
-        assert torch.equal(trainer.agent.goal_norm.mean, mhrl.load_trained(str(checkpoint)).agent.goal_norm.mean)
+        again = mhrl.load_trained(str(checkpoint))
+        try:
+            assert torch.equal(trainer.agent.goal_norm.mean, again.agent.goal_norm.mean)
+        finally:
+            again.close()
     finally:
         trainer.close()
     first_weight = next(iter(state["agent"]["networks"]["critic"]))
