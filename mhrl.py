@@ -82,6 +82,11 @@ class Settings:
     flat_acting_every: int = setting(5, "hier: at every epoch that is a multiple of this, evaluate again on the "
                                      "same episodes acting flat, a = pi_ll(s, g) (the log's "
                                      "success_rate_flat_acting; 0: never)")
+    replan_every: int = setting(1, "hier: the planner and decoder give the worker a new subgoal every K steps and "
+                                "it acts on the last one in between, in collection and evaluation (1: at every "
+                                "step, Algorithm 3)")
+    plan_delay: int = setting(0, "hier, evaluation only: the subgoal the worker acts on was planned from the state "
+                              "this many steps earlier, as after a network round trip (0: none)")
     # Optimisation
     lr: float = setting(1e-3, "Adam learning rate of critic, worker, planner and decoder")
     gamma: float = setting(0.98, "discount")
@@ -380,6 +385,11 @@ class Normaliser:
         the env's goal coordinates."""
         return x * self.std + self.mean
 
+    def unclipped(self, x: torch.Tensor) -> torch.Tensor:
+        """(x - mean) / std without the clips, the inverse of denormalise: a decoded subgoal sent in
+        the env's coordinates comes back as the planner made it (to float rounding)."""
+        return (x - self.mean) / self.std
+
     def state_dict(self) -> dict:
         return {"sum": torch.from_numpy(self.sum), "sumsq": torch.from_numpy(self.sumsq), "count": self.count}
 
@@ -612,15 +622,24 @@ class Agent:
 
     # --- Acting: Algorithm 3 (Algorithm 2 is hops = 1); flat: a = pi_ll(s, g) ---------------------
     @torch.no_grad()
-    def act(self, raw_state: np.ndarray, raw_goal: np.ndarray, rng: Optional[np.random.Generator] = None):
-        """Actions (n, A) in [-1, 1] for a batch of envs; with rng, the collection noise is added."""
+    def plan(self, raw_state: np.ndarray, raw_goal: np.ndarray) -> torch.Tensor:
+        """Alg. 3 lines 4-12: the decoded subgoal D(z_w^(N)) (n, G) for the worker, in its input units
+        (normalised goal coordinates). It goes to the worker as it is, as in the planner's objective
+        (Eq. 8): a clamp to the range of the worker's training goals would make acting differ from
+        what the planner optimises (tutorial Sec. 8, item 2)."""
+        state, goal, quadrant = self.state_norm(raw_state), self.goal_norm(raw_goal), self.quadrant(raw_state)
+        return refine_waypoints(self.critic, self.worker, self.planner, self.decoder,
+                                state, goal, self.s.hops, quadrant)[1]
+
+    @torch.no_grad()
+    def act(self, raw_state: np.ndarray, raw_goal: np.ndarray, rng: Optional[np.random.Generator] = None,
+            subgoal: Optional[torch.Tensor] = None):
+        """Actions (n, A) in [-1, 1] for a batch of envs; with rng, the collection noise is added.
+        Hierarchical: towards `subgoal`, a `plan` made earlier (--replan-every, --plan-delay), or
+        towards one planned now from raw_state when none is given."""
         state, goal, quadrant = self.state_norm(raw_state), self.goal_norm(raw_goal), self.quadrant(raw_state)
         if self.hierarchical:
-            # Alg. 3 lines 4-12. The decoded subgoal goes to the worker as it is, as in the planner's
-            # objective (Eq. 8): a clamp to the range of the worker's training goals would make acting
-            # differ from what the planner optimises (tutorial Sec. 8, item 2).
-            _, goal = refine_waypoints(self.critic, self.worker, self.planner, self.decoder,
-                                       state, goal, self.s.hops, quadrant)
+            goal = self.plan(raw_state, raw_goal) if subgoal is None else subgoal
         action = self.worker(state, goal, quadrant).numpy()  # Alg. 3 line 13
         if rng is None:
             return action
@@ -756,20 +775,38 @@ class Agent:
 # ==================================================================================================
 # Training (Algorithm 1): collection, evaluation, and the loop of epochs and cycles.
 # ==================================================================================================
-def run_episodes(agent: Agent, envs, info: EnvInfo, rng: np.random.Generator, explore: bool) -> tuple[dict, np.ndarray]:
-    """One episode in each env of the vector env, side by side. Returns the episodes (arrays with a
-    leading env axis) and each episode's success flag at its last step."""
+def subgoal_planned_at(t: int, replan_every: int, plan_delay: int) -> int:
+    """The step whose state the worker's subgoal at step t was planned from: plans are made at steps
+    0, K, 2K, ... and each reaches the worker plan_delay steps later; until the first has arrived the
+    worker waits for it (a device at rest at the start of an episode)."""
+    return replan_every * (max(t - plan_delay, 0) // replan_every)
+
+
+def run_episodes(agent: Agent, envs, info: EnvInfo, rng: np.random.Generator, explore: bool,
+                 replan_every: int = 1, plan_delay: int = 0) -> tuple[dict, np.ndarray]:
+    """One episode in each env of the vector env, side by side. A hierarchical agent plans a subgoal
+    every replan_every steps, and the worker acts on the one planned plan_delay steps before (1 and
+    0: a plan at every step, Algorithm 3). Returns the episodes (arrays with a leading env axis) and
+    each episode's success flag at its last step."""
     n, T = envs.num_envs, info.horizon
     episodes = {"state": np.zeros((n, T + 1, info.state_dim), np.float32),
                 "achieved_goal": np.zeros((n, T + 1, info.goal_dim), np.float32),
                 "goal": np.zeros((n, T, info.goal_dim), np.float32),
                 "action": np.zeros((n, T, info.action_dim), np.float32)}
     obs, _ = envs.reset(seed=[int(x) for x in rng.integers(0, 2 ** 31 - 1, n)])
-    step_info = {}
+    step_info, subgoals = {}, {}  # subgoals: the plan made at each replanning step, in the worker's units
     for t in range(T):
         episodes["state"][:, t], episodes["achieved_goal"][:, t] = obs["observation"], obs["achieved_goal"]
         episodes["goal"][:, t] = obs["desired_goal"]
-        action = agent.act(obs["observation"], obs["desired_goal"], rng if explore else None)
+        subgoal = None
+        if agent.hierarchical:
+            if t % replan_every == 0:
+                subgoals[t] = agent.plan(obs["observation"], obs["desired_goal"])
+            # A device would receive this subgoal in the env's goal units (denormalised) and normalise it
+            # back without the clips (as the exported worker does): the same numbers to float rounding.
+            # It is kept in the worker's units so that K = 1, D = 0 is Algorithm 3 to the last bit.
+            subgoal = subgoals[subgoal_planned_at(t, replan_every, plan_delay)]
+        action = agent.act(obs["observation"], obs["desired_goal"], rng if explore else None, subgoal)
         episodes["action"][:, t] = action
         obs, _, _, _, step_info = envs.step(action * info.max_action)
     episodes["state"][:, T], episodes["achieved_goal"][:, T] = obs["observation"], obs["achieved_goal"]
@@ -778,11 +815,12 @@ def run_episodes(agent: Agent, envs, info: EnvInfo, rng: np.random.Generator, ex
 
 def evaluate(agent: Agent, envs, info: EnvInfo, n_episodes: int, rng: np.random.Generator,
              episodes_out: Optional[list] = None) -> float:
-    """Success rate of n_episodes deterministic episodes (no exploration noise). The episodes
-    themselves are appended to episodes_out when one is given."""
+    """Success rate of n_episodes deterministic episodes (no exploration noise), replanning every
+    s.replan_every steps with plans s.plan_delay steps old. The episodes themselves are appended to
+    episodes_out when one is given."""
     successes = []
     while len(successes) < n_episodes:
-        episodes, success = run_episodes(agent, envs, info, rng, explore=False)
+        episodes, success = run_episodes(agent, envs, info, rng, False, agent.s.replan_every, agent.s.plan_delay)
         successes += list(success)
         if episodes_out is not None:
             episodes_out.append(episodes)
@@ -853,7 +891,7 @@ class Trainer:
         """Line 5: one episode in each env with the current policies and exploration noise, stored;
         the normalisers take their statistics from it."""
         with torch_threads(1):  # acting is tiny matmuls; leave the other cores to the envs
-            episodes, _ = run_episodes(self.agent, self.envs, self.info, self.rng, explore=True)
+            episodes, _ = run_episodes(self.agent, self.envs, self.info, self.rng, True, self.s.replan_every)
         self.buffer.store(episodes)
         self.agent.update_normalisers(episodes, self.rng, self.reward_fn)
         self.env_steps += self.s.episodes * self.info.horizon
@@ -887,6 +925,7 @@ class Trainer:
                 "epoch_seconds": seconds.total(), "wall_seconds": self.wall_seconds,
                 **{k: v for k, v in evaluation.items() if k != "success_rate"},
                 "precision": s.precision, "preset": s.preset, "flat_acting_every": s.flat_acting_every,
+                "replan_every": s.replan_every, "plan_delay": s.plan_delay,
                 **self.provenance}
 
     def evaluate_epoch(self) -> dict:
@@ -1745,11 +1784,11 @@ def check_settings(s: Settings) -> None:
         if isinstance(value, float) and not math.isfinite(value):  # nan passes every < and > test below
             raise UsageError(f"{flag} must be a finite number, got {value}")
     positive = ["epochs", "cycles", "episodes", "batch_size", "buffer_size", "hidden", "metric_dim",
-                "asym_heads", "small_hidden", "capable_hidden", "capable_layers", "hops"]
+                "asym_heads", "small_hidden", "capable_hidden", "capable_layers", "hops", "replan_every"]
     for name in positive:
         if getattr(s, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(s, name)}")
-    for name in ["updates", "eval_episodes", "flat_acting_every", "threads", "minutes"]:
+    for name in ["updates", "eval_episodes", "flat_acting_every", "plan_delay", "threads", "minutes"]:
         if getattr(s, name) < 0:
             raise UsageError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(s, name)}")
     if s.hops > 16:
@@ -1768,6 +1807,8 @@ def check_settings(s: Settings) -> None:
         raise UsageError("--action-noise and --action-penalty must be >= 0")
     if s.agent == "flat" and s.reg:
         raise UsageError("--reg > 0 needs --agent hier: the flat baseline has no regulariser")
+    if s.agent == "flat" and (s.replan_every != 1 or s.plan_delay):
+        raise UsageError("--replan-every and --plan-delay need --agent hier: the flat baseline has no planner")
 
 
 METAVARS = {"env": "ID", "log": "PATH", "save": "PATH", "eval": "PATH", "resume": "PATH", "benchmark": "IDS",
@@ -1864,7 +1905,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         restore_sigterm()
 
 
-EVAL_TAKES = {"eval", "eval_episodes", "seed", "episodes", "vector", "threads", "precision"}
+EVAL_TAKES = {"eval", "eval_episodes", "seed", "episodes", "vector", "threads", "precision", "replan_every",
+              "plan_delay"}
 
 
 def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
@@ -1879,7 +1921,8 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
         raise UsageError(f"--{name.replace('_', '-')} {getattr(settings, name)} differs from the checkpoint's "
                          f"{getattr(saved, name)}: --eval evaluates the checkpoint as saved (it takes {takes})")
     trainer = load_trained(settings.eval, state, eval_episodes=settings.eval_episodes, seed=settings.seed,
-                           **{n: getattr(settings, n) for n in ("episodes", "vector", "precision") if n in given})
+                           **{n: getattr(settings, n) for n in ("episodes", "vector", "precision", "replan_every",
+                                                                "plan_delay") if n in given})
     saved = trainer.s
     try:
         trainer.open_envs()
@@ -1889,7 +1932,8 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
         trainer.close()
     epoch = state["training"]["epoch"]
     print(f"{saved.env} {saved.agent} agent, {saved.worker} worker, epoch {epoch}: "
-          f"success rate {success:.3f} over {saved.eval_episodes} episodes")
+          f"success rate {success:.3f} over {saved.eval_episodes} episodes"
+          + (f", a plan every {saved.replan_every} steps, {saved.plan_delay} steps late" if saved.agent == "hier" else ""))
     return 0
 
 
@@ -1900,16 +1944,20 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
 class StandaloneWorker(nn.Module):
     """pi_ll as a device runs it: raw observation (B, S) and raw goal (B, G) in, raw action (B, A) out,
     with the normalisers as constants and the quadrant ensemble's routing inside. The same numbers as
-    the agent's worker on normalised inputs, scaled by max_action (Agent.act without noise, flat)."""
+    the agent's worker on normalised inputs, scaled by max_action (Agent.act without noise). A
+    hierarchy's worker is sent subgoals, D(z_w^(N)) in the env's goal units, and normalises them
+    without the clips, as Agent.act passes them unclamped; a flat worker gets the env's goal, clipped."""
 
     def __init__(self, agent: Agent):
         super().__init__()
         self.worker, self.state_norm, self.goal_norm = agent.worker, agent.state_norm, agent.goal_norm
         self.routes, self.max_action = agent.s.worker == "quadrants", agent.info.max_action
+        self.gets_subgoals = agent.hierarchical
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         quadrant = quadrant_of(observation) if self.routes else None
-        return self.worker(self.state_norm(observation), self.goal_norm(goal), quadrant) * self.max_action
+        goal = self.goal_norm.unclipped(goal) if self.gets_subgoals else self.goal_norm(goal)
+        return self.worker(self.state_norm(observation), goal, quadrant) * self.max_action
 
 
 def seconds_per_call(call: Callable[[], object], repeats: int = 300) -> float:
@@ -1940,7 +1988,12 @@ def export_worker(checkpoint: str, out: str) -> int:
         agent, info = trainer.agent, trainer.info
         device = StandaloneWorker(agent).eval()
         obs, _ = trainer.env.reset(seed=0)
-        observation, goal = (torch.as_tensor(obs[k][None], dtype=torch.float32) for k in ("observation", "desired_goal"))
+        observation, final_goal = (obs[k][None].astype(np.float32) for k in ("observation", "desired_goal"))
+        with torch.no_grad():  # what the device is sent: a hierarchy's subgoal in the env's units, or the goal
+            goal = (agent.goal_norm.denormalise(agent.plan(observation, final_goal)) if agent.hierarchical
+                    else torch.from_numpy(final_goal))
+            expected = agent.act(observation, final_goal) * info.max_action  # the in-process action
+        observation = torch.from_numpy(observation)
         batch = torch.export.Dim("batch")
         exporter_log = logging.getLogger("torch.onnx")
         level, exporter_log.level = exporter_log.level, logging.ERROR  # its notes on ops this model lacks
@@ -1959,23 +2012,20 @@ def export_worker(checkpoint: str, out: str) -> int:
         session = onnxruntime.InferenceSession(out, options, providers=["CPUExecutionProvider"])
         feed = {"observation": observation.numpy(), "goal": goal.numpy()}
         with torch.no_grad(), torch_threads(1):
-            expected = device(observation, goal).numpy()
             difference = float(np.abs(session.run(None, feed)[0] - expected).max())
             onnx_seconds = seconds_per_call(lambda: session.run(None, feed))
             torch_seconds = seconds_per_call(lambda: device(observation, goal))
-            state, goal_n = agent.state_norm(observation), agent.goal_norm(goal)
-            plan_seconds = (seconds_per_call(lambda: refine_waypoints(agent.critic, agent.worker, agent.planner,
-                                                                      agent.decoder, state, goal_n, agent.s.hops,
-                                                                      agent.quadrant(observation.numpy())))
+            plan_seconds = (seconds_per_call(lambda: agent.plan(observation.numpy(), final_goal))
                             if agent.hierarchical else None)
     finally:
         trainer.close()
     parameters = sum(p.numel() for p in device.worker.parameters())
     print(f"{out}: the {agent.s.worker} worker of {checkpoint} ({info.env_id}), {parameters} parameters, "
           f"{os.path.getsize(out) / 1024:.1f} kB")
-    print(f"  inputs: observation (B, {info.state_dim}) and goal (B, {info.goal_dim}), float32 in the env's units; "
-          f"output: action (B, {info.action_dim}) in [-{info.max_action:g}, {info.max_action:g}]")
-    print(f"  onnxruntime against the agent's worker on a real observation: largest difference {difference:.1e}")
+    print(f"  inputs: observation (B, {info.state_dim}) and goal (B, {info.goal_dim}), float32 in the env's units"
+          + (" (the goal: the subgoal the planner sends, normalised inside without the clips)" if agent.hierarchical
+             else "") + f"; output: action (B, {info.action_dim}) in [-{info.max_action:g}, {info.max_action:g}]")
+    print(f"  onnxruntime against the agent's own action on a real observation: largest difference {difference:.1e}")
     print(f"  one action, one thread: onnxruntime {1e6 * onnx_seconds:.0f} us, torch {1e6 * torch_seconds:.0f} us"
           + (f"; one plan in torch (e2, {agent.s.hops} hops, decoder): {1e6 * plan_seconds:.0f} us"
              if plan_seconds is not None else "; a flat agent has no planner"))

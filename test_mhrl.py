@@ -1272,15 +1272,101 @@ def test_every_log_row_and_checkpoint_names_the_code_that_made_it(tmp_path, fini
     assert edited["code_commit"] == "" and edited["code_sha256"] != digest
 
 
-@pytest.mark.parametrize("worker", ["small", "quadrants"])
-def test_the_exported_worker_gives_the_agents_actions_in_onnxruntime_on_real_states(tmp_path, capsys, worker):
+# ==================================================================================================
+# The edge split: a plan every K steps, plans D steps late, the worker exported alone
+# ==================================================================================================
+def test_the_subgoal_at_step_t_was_planned_at_the_last_replanning_step_that_has_arrived():
+    def planned(K, D):
+        return [mhrl.subgoal_planned_at(t, K, D) for t in range(12)]
+    assert planned(1, 0) == list(range(12))
+    assert planned(5, 0) == [0] * 5 + [5] * 5 + [10] * 2
+    assert planned(1, 2) == [0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+    assert planned(5, 1) == [0] * 6 + [5] * 5 + [10]  # step 5's plan arrives at step 6
+
+
+def algorithm_3_episodes(agent, envs, info, rng, explore):
+    """run_episodes as it was before --replan-every: Agent.act plans at every step."""
+    n, T = envs.num_envs, info.horizon
+    states, actions = [], []
+    obs, _ = envs.reset(seed=[int(x) for x in rng.integers(0, 2 ** 31 - 1, n)])
+    for _ in range(T):
+        states.append(obs["observation"])
+        actions.append(agent.act(obs["observation"], obs["desired_goal"], rng if explore else None))
+        obs, _, _, _, _ = envs.step(actions[-1] * info.max_action)
+    return np.stack(states, 1).astype(np.float32), np.stack(actions, 1)  # as the episodes store them
+
+
+@pytest.fixture(scope="module")
+def fetch_agent_and_envs():
+    """A hierarchical FetchPush agent with fitted normalisers (from one collected episode per env) and
+    a sync vector env of two envs."""
+    trainer = mhrl.Trainer(tiny_settings(env="FetchPush-v4", episodes=2, eval_episodes=2, vector="sync",
+                                         precision="fp32"))
+    trainer.open_envs()
+    episodes, _ = mhrl.run_episodes(trainer.agent, trainer.envs, trainer.info, np.random.default_rng(9), True)
+    trainer.agent.update_normalisers(episodes, np.random.default_rng(9), trainer.reward_fn)
+    yield trainer.agent, trainer.envs, trainer.info
+    trainer.close()
+
+
+@pytest.mark.parametrize("explore", [False, True])
+def test_a_plan_at_every_step_without_delay_gives_algorithm_3s_actions_to_the_last_bit(fetch_agent_and_envs, explore):
+    agent, envs, info = fetch_agent_and_envs
+    states, actions = algorithm_3_episodes(agent, envs, info, np.random.default_rng(4), explore)
+    episodes, _ = mhrl.run_episodes(agent, envs, info, np.random.default_rng(4), explore, 1, 0)
+    assert np.array_equal(episodes["state"][:, :-1], states) and np.array_equal(episodes["action"], actions)
+
+
+@pytest.mark.parametrize("replan_every, plan_delay", [(5, 0), (5, 2), (1, 3), (7, 9)])
+def test_the_worker_acts_on_the_plan_made_from_the_state_of_its_replanning_step(
+        fetch_agent_and_envs, monkeypatch, replan_every, plan_delay):
+    """With --replan-every K and --plan-delay D, the planner runs ceil(T / K) times per episode, and
+    the action at step t is the worker's on the plan made from the state at subgoal_planned_at(t)."""
+    agent, envs, info = fetch_agent_and_envs
+    plans = []
+    monkeypatch.setattr(agent, "plan", lambda state, goal, plan=agent.plan: plans.append(1) or plan(state, goal))
+    episodes, _ = mhrl.run_episodes(agent, envs, info, np.random.default_rng(5), False, replan_every, plan_delay)
+    monkeypatch.undo()
+    assert len(plans) == -(-info.horizon // replan_every)
+    goal = episodes["goal"][:, 0]
+    assert all(np.array_equal(episodes["goal"][:, t], goal) for t in range(info.horizon))  # one goal per episode
+    for t in range(info.horizon):
+        source = mhrl.subgoal_planned_at(t, replan_every, plan_delay)
+        subgoal = agent.plan(episodes["state"][:, source], goal)
+        assert np.array_equal(episodes["action"][:, t], agent.act(episodes["state"][:, t], goal, subgoal=subgoal)), t
+    if replan_every > 1:  # it differs from a plan at every step
+        states, actions = algorithm_3_episodes(agent, envs, info, np.random.default_rng(5), False)
+        assert not np.array_equal(episodes["action"], actions)
+
+
+def test_replanning_and_delay_are_logged_taken_by_eval_and_refused_for_the_flat_agent(tmp_path, capsys):
+    checkpoint, log = tmp_path / "run.pt", tmp_path / "run.csv"
+    rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--epochs", "1", "--replan-every", "5",
+                                   "--plan-delay", "1", "--log", str(log), "--save", str(checkpoint)])
+    assert rc == 0, err
+    row = read_csv(log)[0]
+    assert (row["replan_every"], row["plan_delay"]) == ("5", "1")
+    assert mhrl.settings_from_checkpoint(mhrl.load_checkpoint(str(checkpoint))).replan_every == 5
+    rc, out, err = run_main(capsys, ["--eval", str(checkpoint), "--eval-episodes", "2", "--replan-every", "2",
+                                     "--plan-delay", "3"])
+    assert rc == 0 and "a plan every 2 steps, 3 steps late" in out, err
+    rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", "--agent", "flat", *TINY, "--replan-every", "2"])
+    assert rc == 2 and "need --agent hier" in err and len(err.strip().splitlines()) == 1
+    rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", *TINY, "--replan-every", "0"])
+    assert rc == 2 and "--replan-every must be at least 1" in err
+
+
+@pytest.mark.parametrize("agent_kind, worker", [("hier", "small"), ("hier", "quadrants"), ("flat", "small")])
+def test_the_exported_worker_gives_the_agents_actions_in_onnxruntime_on_real_states(tmp_path, capsys, agent_kind,
+                                                                                     worker):
     """--export-worker: raw observation and raw goal in, raw action out, normalisers and the quadrant
-    routing inside, and onnxruntime's actions are the agent's worker's (fp32) to 1e-5 on states of the
-    env from 64 resets, which visit all four quadrants of the maze."""
+    routing inside. A hierarchy's device is sent the subgoal in the env's goal units, a flat one the
+    goal. onnxruntime's actions are the agent's own (Agent.act, fp32) to 1e-5 on states of the env
+    from 64 resets, which visit all four quadrants of the maze."""
     import onnxruntime  # results/requirements.txt, which CI installs
     checkpoint, exported = tmp_path / "run.pt", tmp_path / "worker.onnx"
-    assert run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--worker", worker, *TINY, "--epochs", "1",
-                             "--save", str(checkpoint)])[0] == 0
+    assert run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--agent", agent_kind, "--worker", worker,
+                             *TINY, "--epochs", "1", "--save", str(checkpoint)])[0] == 0
     rc, out, err = run_main(capsys, ["--export-worker", str(checkpoint), str(exported)])
     assert rc == 0 and "largest difference" in out, err
     assert sorted(os.listdir(tmp_path)) == ["run.pt", "worker.onnx"]  # one file, its weights inside
@@ -1290,14 +1376,14 @@ def test_the_exported_worker_gives_the_agents_actions_in_onnxruntime_on_real_sta
         agent = trainer.agent
         state = np.stack([r["observation"] for r in resets]).astype(np.float32)
         goal = np.stack([r["desired_goal"] for r in resets]).astype(np.float32)
+        expected = agent.act(state, goal) * trainer.info.max_action
         with torch.no_grad():
-            expected = (agent.worker(agent.state_norm(state), agent.goal_norm(goal), agent.quadrant(state))
-                        * trainer.info.max_action).numpy()
+            sent = agent.goal_norm.denormalise(agent.plan(state, goal)).numpy() if agent_kind == "hier" else goal
     finally:
         trainer.close()
     assert len(set(mhrl.quadrant_of(state).tolist())) == 4
     session = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
-    got = session.run(None, {"observation": state, "goal": goal})[0]
+    got = session.run(None, {"observation": state, "goal": sent})[0]
     assert got.shape == expected.shape and np.abs(got - expected).max() < 1e-5
 
 

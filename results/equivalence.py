@@ -23,7 +23,9 @@ import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOT_COMPARED = {"collect_seconds", "update_seconds", "eval_seconds", "epoch_seconds", "wall_seconds",
-                "code_sha256", "code_commit", "torch_version", "cpu_amx", "flat_acting_every"}
+                "code_sha256", "code_commit", "torch_version", "cpu_amx",
+                # settings columns that a version may lack, at their defaults here
+                "flat_acting_every", "replan_every", "plan_delay"}
 SCHEDULE = ["--cycles", "2", "--episodes", "2", "--updates", "4", "--batch-size", "64", "--eval-episodes", "4",
             "--epochs", "2", "--precision", "fp32", "--threads", "1", "--seed", "3", "--vector", "sync",
             "--hidden", "64"]
