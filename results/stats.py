@@ -43,8 +43,11 @@ SEED = 0            # of the bootstrap resampling, so that every number here is 
 TOLERANCE = 1e-9    # equal scores (means of multiples of 1/20) may differ in the last float bit
 SEEDS_FOR_A_VERDICT = 3  # finished seeds each side of a comparison needs; until then it is "pending"
 
-# Zero-action success rates (shared/reference-implementation.md: FetchPush over 200 episodes).
-CHANCE = {"FetchPush-v4": 0.055, "PointMaze_Medium_Diverse_GR-v3": 0.0}
+# Zero-action success rates over 200 episodes: FetchPush from shared/reference-implementation.md, the
+# others from `python results/chance.py FetchPickAndPlace-v4 FetchSlide-v4 HandManipulateEggRotate-v1
+# PointMaze_Medium_Diverse_GR-v3` (which also gives FetchPush's 0.055).
+CHANCE = {"FetchPush-v4": 0.055, "FetchPickAndPlace-v4": 0.025, "FetchSlide-v4": 0.0,
+          "HandManipulateEggRotate-v1": 0.0, "PointMaze_Medium_Diverse_GR-v3": 0.0}
 
 # Method folder -> name in tables and legends, in the order they are shown.
 LABELS = {
