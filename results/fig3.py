@@ -1,0 +1,233 @@
+"""Figure 3 of the paper on its five tasks (Sec. 5.3.1: with the small worker the hierarchy beats the
+flat agent), from the logs of results/fig3/<task>/<method>/seed<N>.csv (jobs: results/jobs_fig3*.txt).
+
+    python results/fig3.py     # the table, rliable's aggregate, results/fig3.png and results/fig3_aggregate.png
+
+The table: per task and method, the final score (mean success of the last stats.LAST_EPOCHS
+evaluations) as an IQM over seeds with its 95% interval, the verdicts of "X > flat" and "X > chance"
+by the rule of results/README.md (stats.verdict), P(X > flat), and the budget the runs were scored at.
+A task with fewer than stats.SEEDS_FOR_A_VERDICT finished seeds of a method is pending; one that never
+ran says so. Runs of different code are refused, unless results/equivalences.txt joins them.
+
+The aggregate, over the tasks where all three methods have at least SEEDS_FOR_A_VERDICT seeds: rliable's
+IQM across tasks (stratified bootstrap over runs within tasks, on the first n seeds of every task and
+method, n the smallest count among them), the performance profile (the fraction of runs whose final
+score exceeds tau), and P(hierarchy > flat) averaged over tasks, each with its 95% interval.
+
+The figure: one column per task, success against env steps (top) and wall minutes (bottom), the IQM
+over seeds with its 95% band, and the zero-action chance level.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import warnings
+
+import numpy as np
+
+import stats  # results/stats.py, beside this file
+from rliable import library as rly
+from rliable import metrics
+
+RESULTS = stats.RESULTS
+TASKS = {  # the paper's Fig. 3 order: folder under results/ -> (env, title)
+    "fig3/pickandplace": ("FetchPickAndPlace-v4", "FetchPickAndPlace"),
+    "fig3/slide": ("FetchSlide-v4", "FetchSlide"),
+    "fig3/fetchpush": ("FetchPush-v4", "FetchPush"),
+    "fig3/eggrotate": ("HandManipulateEggRotate-v1", "HandManipulateEggRotate"),
+    "fig3/pointmaze": ("PointMaze_Medium_Diverse_GR-v3", "PointMaze Medium (laptop preset)"),
+}
+METHODS = ["flat", "hier_reg0", "hier_reg1"]
+HIERARCHIES = ["hier_reg0", "hier_reg1"]
+FIGURE = os.path.join(RESULTS, "fig3.png")
+AGGREGATE_FIGURE = os.path.join(RESULTS, "fig3_aggregate.png")
+STYLES = {"flat": "tab:blue", "hier_reg0": "tab:orange", "hier_reg1": "tab:green"}
+
+
+def task_logs(task: str) -> dict[str, list[dict[str, np.ndarray]]]:
+    folder = os.path.join(RESULTS, task)
+    return stats.experiment_logs(folder) if os.path.isdir(folder) else {}
+
+
+def budget(runs: list[dict[str, np.ndarray]]) -> str:
+    """'600k steps, 24k updates (12 epochs)': where the runs of a task are scored."""
+    length = stats.common_length(runs)
+    return (f"{int(runs[0]['env_steps'][length - 1]) // 1000}k steps, "
+            f"{int(runs[0]['updates'][length - 1]) // 1000}k updates ({length} epochs)")
+
+
+def precisions(runs: list[dict[str, np.ndarray]]) -> str:
+    return "/".join(sorted({p for run in runs for p in run.get("precision", ["?"])}))
+
+
+def table(equivalences: str = stats.EQUIVALENCES) -> list[str]:
+    lines = ["| task | budget | method | seeds | precision | final score: IQM [95% CI] | P(X > flat) [95% CI] "
+             "| X > flat | X > chance |", "|---|---|---|---|---|---|---|---|---|"]
+    for task, (env, title) in TASKS.items():
+        logs = task_logs(task)
+        if not logs:
+            lines.append(f"| {title} | — | — | 0 | — | not run yet | — | — | — |")
+            continue
+        chance = stats.CHANCE[env]
+        scored = budget(next(iter(logs.values())))
+        try:
+            marked = stats.mark([run for runs in logs.values() for run in runs], equivalences)
+        except stats.DifferentCode as refusal:
+            lines.append(f"| {title} | {scored} | all | — | — | **{refusal}** | — | — | — |")
+            continue
+        if len({precisions(runs) for runs in logs.values()}) > 1:  # a task's comparison never mixes them
+            lines.append(f"| {title} | {scored} | all | — | mixed | **refused: runs of different precision** "
+                         "| — | — | — |")
+            continue
+        flat = logs.get("flat", [])
+        flat_scores = stats.final_scores(flat) if flat else None
+        flat_ready = flat and len(flat) >= stats.SEEDS_FOR_A_VERDICT
+        for method in METHODS:
+            runs = logs.get(method, [])
+            if not runs:
+                lines.append(f"| {title} | {scored} | {stats.label(method)} | 0 | — | not run yet | — | — | — |")
+                continue
+            scores = stats.final_scores(runs)
+            ready = len(runs) >= stats.SEEDS_FOR_A_VERDICT
+            interval = stats.iqm_interval(scores)
+            score = stats.fmt(*interval) if ready else f"pending ({len(runs)} of {stats.SEEDS_FOR_A_VERDICT} seeds)"
+            versus_flat = above_flat = "—"
+            if method != "flat":
+                if ready and flat_ready:
+                    versus_flat = stats.fmt(*stats.improvement_probability(scores, flat_scores))
+                    above_flat = stats.verdict(">", interval[1:], stats.iqm_interval(flat_scores)[1:]) + marked
+                else:
+                    above_flat = "pending"
+            above_chance = stats.verdict(">", interval[1:], (chance, chance)) + marked if ready else "pending"
+            lines.append(f"| {title} | {scored} | {stats.label(method)} | {len(runs)} | {precisions(runs)} | "
+                         f"{score}{marked if ready else ''} | {versus_flat} | {above_flat} | {above_chance} |")
+    return stats.with_note(lines)
+
+
+def aggregate_scores() -> tuple[list[str], dict[str, np.ndarray]]:
+    """(tasks, {method: final scores (runs, tasks)}) over the tasks where every method has enough seeds."""
+    tasks, per_task = [], {}
+    for task in TASKS:
+        logs = task_logs(task)
+        if all(len(logs.get(m, [])) >= stats.SEEDS_FOR_A_VERDICT for m in METHODS):
+            tasks.append(task)
+            per_task[task] = {m: stats.final_scores(logs[m]) for m in METHODS}
+    if not tasks:
+        return [], {}
+    runs = min(len(per_task[t][m]) for t in tasks for m in METHODS)
+    return tasks, {m: np.stack([per_task[t][m][:runs] for t in tasks], axis=1) for m in METHODS}
+
+
+def aggregate(equivalences: str = stats.EQUIVALENCES) -> tuple[list[str], dict[str, np.ndarray]]:
+    tasks, scores = aggregate_scores()
+    if len(tasks) < 2:
+        return [f"The aggregate over tasks waits for two tasks with {stats.SEEDS_FOR_A_VERDICT} finished seeds of "
+                f"every method; {len(tasks)} so far."], {}
+    try:
+        stats.code_class([run for t in tasks for runs in task_logs(t).values() for run in runs], equivalences)
+    except stats.DifferentCode as refusal:
+        return [f"The aggregate over tasks: {refusal}."], {}
+    names = ", ".join(TASKS[t][1] for t in tasks)
+    lines = [f"Over {len(tasks)} tasks ({names}), {scores['flat'].shape[0]} runs per task and method "
+             f"(bootstrap: {stats.REPS} resamples, seed {stats.SEED}):", "",
+             "| method | IQM across tasks [95% CI] | P(X > flat) over tasks [95% CI] |", "|---|---|---|"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # rliable hands arch a RandomState
+        point, interval = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]),
+                                                     reps=stats.REPS, random_state=np.random.RandomState(stats.SEED))
+        for method in METHODS:
+            improvement = "—"
+            if method != "flat":
+                np.random.seed(stats.SEED)  # rliable's independent bootstrap draws from numpy's global generator
+                p, p_interval = rly.get_interval_estimates(
+                    {"x": [scores[method], scores["flat"]]},
+                    lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps=stats.REPS)
+                improvement = stats.fmt(p["x"][0], p_interval["x"][0, 0], p_interval["x"][1, 0])
+            lines.append(f"| {stats.label(method)} | {stats.fmt(point[method][0], interval[method][0, 0], interval[method][1, 0])} "
+                         f"| {improvement} |")
+    return lines, scores
+
+
+def plot_curves(out: str = FIGURE) -> str:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    figure, axes = plt.subplots(2, len(TASKS), figsize=(4.2 * len(TASKS), 7.2), squeeze=False)
+    for column, (task, (env, title)) in enumerate(TASKS.items()):
+        by_steps, by_minutes = axes[0, column], axes[1, column]
+        logs = task_logs(task)
+        for method in METHODS:
+            runs = logs.get(method, [])
+            if not runs:
+                continue
+            length = stats.common_length(runs)
+            iqm, low, high = stats.iqm_curve(np.stack([run["success_rate"][:length] for run in runs]))
+            steps = runs[0]["env_steps"][:length]
+            minutes = np.mean([run["wall_seconds"][:length] for run in runs], axis=0) / 60
+            for axis, x in [(by_steps, steps), (by_minutes, minutes)]:
+                axis.plot(x, iqm, color=STYLES[method], marker="o", ms=2.5,
+                          label=f"{stats.label(method)} ({len(runs)} seed{'s' * (len(runs) != 1)})")
+                axis.fill_between(x, low, high, color=STYLES[method], alpha=0.15, lw=0)
+        chance = stats.CHANCE[env]
+        for axis in (by_steps, by_minutes):
+            axis.axhline(chance, color="0.3", ls=":", lw=1.2, label=f"chance ({chance:g})")
+            axis.grid(alpha=0.3)
+            axis.set_ylim(-0.03, 1.03)
+            if not logs:
+                axis.text(0.5, 0.5, "not run yet", ha="center", va="center", transform=axis.transAxes, color="0.4")
+            else:
+                axis.legend(fontsize=7, loc="upper left")
+        by_steps.set_title(title, fontsize=10)
+        by_steps.set_xlabel("env steps")
+        by_steps.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
+        by_minutes.set_xlabel("wall minutes (mean over seeds)")
+        if column == 0:
+            by_steps.set_ylabel("success rate")
+            by_minutes.set_ylabel("success rate")
+    figure.suptitle("Fig. 3 on the five tasks, small worker (8 units): IQM over seeds of the success rate, "
+                    "band its 95% CI (stratified bootstrap over seeds)", fontsize=10)
+    figure.tight_layout()
+    figure.savefig(out, dpi=110)
+    plt.close(figure)
+    return out
+
+
+def plot_aggregate(scores: dict[str, np.ndarray], out: str = AGGREGATE_FIGURE) -> str:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    taus = np.linspace(0.0, 1.0, 101)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        profiles, bands = rly.create_performance_profile(scores, taus, reps=stats.REPS)
+    figure, axis = plt.subplots(figsize=(5.5, 4))
+    for method in METHODS:
+        axis.plot(taus, profiles[method], color=STYLES[method], label=stats.label(method))
+        axis.fill_between(taus, bands[method][0], bands[method][1], color=STYLES[method], alpha=0.15, lw=0)
+    axis.set_xlabel("final success rate τ")
+    axis.set_ylabel("fraction of runs with score > τ")
+    axis.set_title(f"Performance profile over {scores['flat'].shape[1]} tasks, "
+                   f"{scores['flat'].shape[0]} runs each (95% bands)", fontsize=9)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(out, dpi=120)
+    plt.close(figure)
+    return out
+
+
+def main() -> int:
+    print("## Figure 3 on the five tasks\n")
+    print("\n".join(table()) + "\n")
+    lines, scores = aggregate()
+    print("\n".join(lines) + "\n")
+    print(f"wrote {os.path.relpath(plot_curves(), stats.RESULTS)}")
+    if scores:
+        print(f"wrote {os.path.relpath(plot_aggregate(scores), stats.RESULTS)}")
+    return 0
+
+
+if __name__ == "__main__":
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `| head` ends it quietly
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""results/fig3.py: the Fig. 3 table and aggregate apply the verdict and provenance rules of results/README.md."""
+from __future__ import annotations
+
+import os
+import sys
+
+import pytest
+
+import fig3
+import jobs
+import stats
+
+sys.path.insert(0, os.path.dirname(stats.RESULTS))
+import mhrl  # noqa: E402
+
+A, B = "aaaaaaaaaaaa", "bbbbbbbbbbbb"
+SUCCESS = {"flat": [0.10, 0.12, 0.08], "hier_reg0": [0.30, 0.45, 0.20], "hier_reg1": [0.60, 0.70, 0.65]}
+
+
+@pytest.fixture
+def logs(tmp_path, monkeypatch):
+    """Writes results/fig3/<task>/<method>/seed<k>.csv under tmp_path as runs do (no jobs file: every log
+    counts as finished), 3 epochs each, with one success rate per run."""
+    for module in (jobs, stats, fig3):
+        monkeypatch.setattr(module, "RESULTS", str(tmp_path))
+    monkeypatch.setattr(stats, "REPS", 100)
+    monkeypatch.setattr(fig3, "FIGURE", str(tmp_path / "fig3.png"))
+    monkeypatch.setattr(fig3, "AGGREGATE_FIGURE", str(tmp_path / "fig3_aggregate.png"))
+    jobs.results_jobs.cache_clear()
+
+    def write(task: str, method: str, seed: int, success: float, code: str = A, precision: str = "bf16") -> None:
+        rows = [{"epoch": e, "env_steps": e * 50000, "updates": e * 2000, "success_rate": success,
+                 "wall_seconds": e * 300.0, "precision": precision, "code_sha256": code} for e in range(1, 4)]
+        mhrl.write_csv(str(tmp_path / task / method / f"seed{seed}.csv"), rows)
+
+    def write_task(task: str, **changes) -> None:
+        for method, scores in SUCCESS.items():
+            for seed, success in enumerate(scores):
+                write(task, method, seed, success, **changes)
+    yield write, write_task
+    jobs.results_jobs.cache_clear()
+
+
+def rows_of(lines: list[str], title: str) -> list[str]:
+    return [line for line in lines if line.startswith(f"| {title} |")]
+
+
+def test_the_table_gives_each_method_its_interval_and_verdicts_and_says_what_has_not_run(logs):
+    write, write_task = logs
+    write_task("fig3/fetchpush")
+    lines = fig3.table()
+    push = rows_of(lines, "FetchPush")
+    assert len(push) == 3 and all("150k steps, 6k updates (3 epochs)" in row for row in push)
+    flat, reg0, reg1 = push
+    assert "| 0.100 [" in flat and flat.endswith("| — | — | holds |")  # above FetchPush's chance, 0.055
+    assert reg1.endswith("| holds | holds |") and "1.000 [1.000, 1.000]" in reg1
+    assert rows_of(lines, "FetchSlide") == ["| FetchSlide | — | — | 0 | — | not run yet | — | — | — |"]
+
+
+def test_a_method_with_fewer_than_three_seeds_is_pending(logs):
+    write, _ = logs
+    for seed in range(3):
+        write("fig3/fetchpush", "flat", seed, 0.1)
+    write("fig3/fetchpush", "hier_reg1", 0, 0.9)
+    reg1 = rows_of(fig3.table(), "FetchPush")[-1]
+    assert "pending (1 of 3 seeds)" in reg1 and reg1.endswith("| pending | pending |")
+    assert "not run yet" in rows_of(fig3.table(), "FetchPush")[1]  # hier_reg0
+
+
+def test_runs_of_different_code_or_of_different_precision_are_not_compared(logs):
+    write, write_task = logs
+    write_task("fig3/fetchpush")
+    write("fig3/fetchpush", "flat", 0, 0.1, code=B)
+    assert "refused: runs of different code" in rows_of(fig3.table(), "FetchPush")[0]
+    write("fig3/fetchpush", "flat", 0, 0.1, precision="fp32")
+    assert "refused: runs of different precision" in rows_of(fig3.table(), "FetchPush")[0]
+
+
+def test_the_aggregate_waits_for_two_tasks_then_gives_the_iqm_across_tasks_and_p_of_improvement(logs):
+    write, write_task = logs
+    write_task("fig3/fetchpush")
+    lines, scores = fig3.aggregate()
+    assert not scores and "0 so far" not in lines[0] and "1 so far" in lines[0]
+    write_task("fig3/pointmaze")
+    lines, scores = fig3.aggregate()
+    assert scores["flat"].shape == (3, 2)  # 3 runs on each of 2 tasks
+    reg1 = next(line for line in lines if line.startswith("| Hierarchy + Reg."))
+    assert reg1.endswith("| 1.000 [1.000, 1.000] |")  # every λ=1 run beats every flat run on both tasks
+    assert os.path.getsize(fig3.plot_curves()) > 0 and os.path.getsize(fig3.plot_aggregate(scores)) > 0
+    write("fig3/pointmaze", "flat", 1, 0.1, code=B)
+    lines, scores = fig3.aggregate()
+    assert not scores and "refused: runs of different code" in lines[0]
