@@ -12,6 +12,13 @@ measured, the mean (the targets are stated on the mean: >= 0.5, stretch 0.8) and
 its 95% interval, and the verdict of the rule of results/README.md on "hierarchy > flat"; beside
 them, per seed, the mean over the evaluations of the budget's last third and the best evaluation,
 which show how steady the curve is where it is scored.
+
+Provenance (results/README.md, "Provenance"): the mean, the IQM, the target and the verdict pool or
+compare runs, so they take runs of one code only, by stats.mark: for a method whose scored runs are of
+different code (unless results/equivalences.txt joins them) they give way to `refused: runs of
+different code (A vs B)`, and so does the verdict when hierarchy and flat differ. Logs older than
+the provenance column are scored and their IQM and verdict marked " †", with stats.UNRECORDED_NOTE
+below the table.
 """
 from __future__ import annotations
 
@@ -46,29 +53,41 @@ def late_mean_and_best(run: dict[str, np.ndarray], minutes: float = BUDGET_MINUT
     return float(late.mean()) if len(late) else float("nan"), float(within.max()) if len(within) else float("nan")
 
 
-def table(folder: str) -> list[str]:
+def table(folder: str, equivalences: str = stats.EQUIVALENCES) -> list[str]:
     """Markdown rows for one env's folder (results/laptop_<env>/<method>/seed<k>.csv)."""
-    rows, scores = [], {}
+    rows, scores, scored_runs = [], {}, {}
     for method, runs in stats.method_logs(folder).items():
-        measured = [s for s in (score(run) for run in runs) if s is not None]
+        scored_runs[method] = [run for run in runs if score(run) is not None]
+        measured = [score(run) for run in scored_runs[method]]
         if not measured:
+            continue
+        seeds = ", ".join(f"{s:.2f} ({m:.1f} min, {steps // 1000}k steps)" for s, m, steps in measured)
+        context = ", ".join(f"{late:.2f} / {best:.2f}" for late, best in map(late_mean_and_best, runs))
+        try:
+            marked = stats.mark(scored_runs[method], equivalences)
+        except stats.DifferentCode as refusal:  # the per-seed scores stand; what pools them does not
+            rows.append(f"| {stats.label(method)} | {len(measured)} | {seeds} | — | {refusal} | — | {context} |")
             continue
         success = np.array([s[0] for s in measured])
         scores[method] = success
         iqm, low, high = stats.iqm_interval(success)
         mean = success.mean()
         met = "stretch met" if mean >= STRETCH else "met" if mean >= TARGET else "not met"
-        seeds = ", ".join(f"{s:.2f} ({m:.1f} min, {steps // 1000}k steps)" for s, m, steps in measured)
-        context = ", ".join(f"{late:.2f} / {best:.2f}" for late, best in map(late_mean_and_best, runs))
         rows.append(f"| {stats.label(method)} | {len(measured)} | {seeds} | {mean:.3f} | "
-                    f"{iqm:.3f} [{low:.3f}, {high:.3f}] | {met} | {context} |")
+                    f"{iqm:.3f} [{low:.3f}, {high:.3f}]{marked} | {met} | {context} |")
     header = ["| method | seeds | success at the last evaluation within 30 min, per seed | mean | IQM [95% CI] | "
               f"target (mean >= {TARGET}) | per seed: mean over minutes 20-30 / best evaluation within 30 min |",
               "|---|---|---|---|---|---|---|"]
-    if "hier_reg1" in scores and "flat" in scores and min(len(scores["hier_reg1"]), len(scores["flat"])) >= 3:
-        claim = stats.verdict(">", stats.iqm_interval(scores["hier_reg1"])[1:], stats.iqm_interval(scores["flat"])[1:])
-        rows.append(f"\n'Hierarchy > flat' within 30 minutes (the rule of results/README.md): **{claim}**")
-    return header + rows
+    compared = scored_runs.get("hier_reg1", []), scored_runs.get("flat", [])
+    if min(map(len, compared)) >= 3:
+        try:
+            marked = stats.mark(compared[0] + compared[1], equivalences)
+            hier, flat = (stats.iqm_interval(scores[m])[1:] for m in ("hier_reg1", "flat"))
+            claim = f"**{stats.verdict('>', hier, flat)}**{marked}"
+        except stats.DifferentCode as refusal:
+            claim = f"**{refusal}**"
+        rows.append(f"\n'Hierarchy > flat' within 30 minutes (the rule of results/README.md): {claim}")
+    return stats.with_note(header + rows)
 
 
 def main() -> None:

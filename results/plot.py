@@ -9,6 +9,13 @@ Curves: success rate against env steps (left) and against wall-clock minutes (ri
 interquartile mean over seeds at each evaluation, the band its 95% stratified-bootstrap interval
 over seeds (rliable, via results/stats.py, which also prints the tables), the dashed line the
 zero-action chance level.
+
+Provenance (results/README.md, "Provenance"): a curve pools a method's seeds, so it takes runs of one
+code only, by stats.mark. A method whose runs are of different code (unless results/equivalences.txt
+joins them) gets no curve: the figure keeps the other methods, and stderr says `plot.py: <experiment>
+<method>: refused: runs of different code (A vs B)`. A method whose logs are older than the
+provenance column is drawn with " †" at the end of its legend label, and the note
+stats.UNRECORDED_NOTE is printed once, after the figures.
 """
 from __future__ import annotations
 
@@ -34,12 +41,20 @@ STYLES = {"flat": ("tab:blue", "-"), "flat_capable": ("tab:blue", "-"), "flat_mr
           "hops1": ("tab:purple", "-"), "hops2": ("tab:green", "-"), "hops4": ("tab:red", "-")}
 
 
-def plot_curves(folder: str) -> str:
+def plot_curves(folder: str, equivalences: str = stats.EQUIVALENCES) -> tuple[str, bool]:
+    """The figure of an experiment's curves, written beside its folder: (its path, whether a curve is
+    marked stats.UNRECORDED_MARK). A method whose runs are of different code gets no curve (stderr says so)."""
     name = os.path.basename(os.path.normpath(folder))
     chance = stats.CHANCE[stats.env_of(folder)]
     figure, (by_steps, by_minutes) = plt.subplots(1, 2, figsize=(11, 4.4), sharey=True)
-    top, seeds = chance, set()
+    top, seeds, marked = chance, set(), False
     for i, (method, runs) in enumerate(stats.experiment_logs(folder).items()):
+        try:
+            mark = stats.mark(runs, equivalences)
+        except stats.DifferentCode as refusal:
+            print(f"plot.py: {name} {method}: {refusal}", file=sys.stderr)
+            continue
+        marked = marked or mark == stats.UNRECORDED_MARK
         length = stats.common_length(runs)
         curves = np.stack([run["success_rate"][:length] for run in runs])  # (seeds, epochs)
         iqm, low, high = stats.iqm_curve(curves)
@@ -49,7 +64,7 @@ def plot_curves(folder: str) -> str:
         for axis, x in [(by_steps, steps), (by_minutes, minutes)]:
             # Each method drawn thinner than the one before, so that identical curves stay visible.
             line, = axis.plot(x, iqm, color=colour, ls=dashes, lw=3.0 - 0.5 * i, marker="o", ms=2.5,
-                              label=f"{stats.label(method)} ({len(runs)} seed{'s' * (len(runs) != 1)})")
+                              label=f"{stats.label(method)} ({len(runs)} seed{'s' * (len(runs) != 1)}){mark}")
             axis.fill_between(x, low, high, color=line.get_color(), alpha=0.15, lw=0)
         top, seeds = max(top, high.max()), seeds | {len(runs)}
     for axis in (by_steps, by_minutes):
@@ -72,7 +87,7 @@ def plot_curves(folder: str) -> str:
     figure.savefig(out, dpi=120)
     plt.close(figure)
     print(f"wrote {out}")
-    return out
+    return out, marked
 
 
 def wall_cell(maze, point: np.ndarray) -> bool:
@@ -306,8 +321,8 @@ if __name__ == "__main__":
     fetch.add_argument("--episodes", type=int, default=50, help="evaluation episodes per checkpoint [50]")
     args = parser.parse_args()
     if args.command == "curves":
-        for folder in args.folders:
-            plot_curves(folder)
+        if any([plot_curves(folder)[1] for folder in args.folders]):  # a list: every figure is drawn
+            print(stats.UNRECORDED_NOTE)
     elif args.command == "subgoals":
         plot_subgoals(args.checkpoint, args.out, args.episodes, args.measure)
     else:

@@ -13,6 +13,12 @@ curve: how fast it learns) and `last` the last epoch's (each a 100-episode evalu
 methods' rliable IQM 95% intervals): it holds only if bf16's interval lies wholly below fp32's. The
 per-seed differences bf16 - fp32 are printed beside it. `auto` may pick bf16 only if the claim does
 not hold on every task and score.
+
+Provenance (results/README.md, "Provenance"): a task's row and panel pool and compare its fp32 and
+bf16 runs, so they take runs of one code only, by stats.mark. A task whose runs are of different code
+(unless results/equivalences.txt joins them) is refused as stats.py refuses: its rows and its panel
+say `refused: runs of different code (A vs B)`. Logs older than the provenance column are compared
+and their verdicts and curves marked " †", with stats.UNRECORDED_NOTE below the table.
 """
 from __future__ import annotations
 
@@ -41,7 +47,7 @@ def per_update_ms(run: dict[str, np.ndarray]) -> float:
     return float(1000 * run["update_seconds"].sum() / max(1, updates.sum()))
 
 
-def main() -> None:
+def main(equivalences: str = stats.EQUIVALENCES) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -50,6 +56,7 @@ def main() -> None:
     print("| task | score | fp32 IQM [95% CI] | bf16 IQM [95% CI] | bf16 − fp32 per seed | 'bf16 learns worse' |"
           " ms per update fp32 → bf16 (pairs side by side) |")
     print("|---|---|---|---|---|---|---|")
+    any_marked = False
     for axis, (task, title) in zip(axes[0], TASKS.items()):
         fp32, bf16 = runs_of(task, "fp32"), runs_of(task, "bf16")
         seeds = sorted(s for s in fp32 if s in bf16)  # pairs whose two runs are both finished
@@ -58,12 +65,21 @@ def main() -> None:
             axis.set(title=title, xticks=[], yticks=[])
             axis.text(0.5, 0.5, "no complete pair yet", ha="center", va="center", transform=axis.transAxes)
             continue
+        try:
+            marked = stats.mark([runs[s] for runs in (fp32, bf16) for s in seeds], equivalences)
+        except stats.DifferentCode as refusal:
+            for score in ["mean over epochs", "last epoch"]:
+                print(f"| {title} | {score} | — | — | — | {refusal} | — |")
+            axis.set(title=title, xticks=[], yticks=[])
+            axis.text(0.5, 0.5, str(refusal), ha="center", va="center", transform=axis.transAxes)
+            continue
+        any_marked = any_marked or marked == stats.UNRECORDED_MARK
         length = min(len(fp32[s]["success_rate"]) for s in seeds)
         for score, cut in [("mean over epochs", slice(0, length)), ("last epoch", slice(length - 1, length))]:
             x = np.array([bf16[s]["success_rate"][cut].mean() for s in seeds])
             y = np.array([fp32[s]["success_rate"][cut].mean() for s in seeds])
             bx, by = stats.iqm_interval(x), stats.iqm_interval(y)
-            worse = (stats.verdict(">", by[1:], bx[1:]) if len(seeds) >= 3  # "fp32 > bf16"
+            worse = (stats.verdict(">", by[1:], bx[1:]) + marked if len(seeds) >= 3  # "fp32 > bf16"
                      else f"not judged: {len(seeds)} seed{'s' if len(seeds) > 1 else ''}, the rule needs 3")
             times = (f"{np.mean([per_update_ms(fp32[s]) for s in seeds]):.0f} → "
                      f"{np.mean([per_update_ms(bf16[s]) for s in seeds]):.0f}") if score.startswith("mean") else ""
@@ -73,13 +89,15 @@ def main() -> None:
         for precision, runs, colour in [("fp32", fp32, "tab:blue"), ("bf16", bf16, "tab:orange")]:
             curves = np.stack([runs[s]["success_rate"][:length] for s in seeds])
             point, low, high = stats.iqm_curve(curves)
-            axis.plot(steps, point, color=colour, marker=".", label=f"{precision} ({len(seeds)} seeds)")
+            axis.plot(steps, point, color=colour, marker=".", label=f"{precision} ({len(seeds)} seeds){marked}")
             axis.fill_between(steps, low, high, color=colour, alpha=0.2)
         chance = stats.CHANCE["FetchPush-v4" if task.startswith("fetchpush") else "PointMaze_Medium_Diverse_GR-v3"]
         axis.axhline(chance, color="grey", linestyle=":", label=f"chance, zero action ({chance:g})")
         axis.set(title=title, xlabel="env steps", ylabel="success rate (100 episodes)")
         axis.grid(alpha=0.3)
         axis.legend()
+    if any_marked:
+        print(f"\n{stats.UNRECORDED_NOTE}")
     figure.suptitle("--precision bf16 against fp32: IQM over seeds, band its 95% CI (stratified bootstrap)")
     figure.tight_layout()
     figure.savefig(os.path.join(stats.RESULTS, "precision_ab.png"), dpi=110)

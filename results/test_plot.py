@@ -1,12 +1,21 @@
-"""results/plot.py: the wall geometry behind the subgoal statistics (issue 'results/, second pass', Fig. 9)."""
+"""results/plot.py: the wall geometry behind the subgoal statistics (issue 'results/, second pass', Fig. 9),
+the push frame of the FetchPush subgoal figure, and the provenance rule of the learning curves."""
 from __future__ import annotations
+
+import os
+import sys
 
 import gymnasium as gym
 import gymnasium_robotics
 import numpy as np
 import pytest
 
+import jobs
 import plot
+import stats
+
+sys.path.insert(0, os.path.dirname(stats.RESULTS))
+import mhrl  # noqa: E402  (its write_csv writes the logs, as a run does)
 
 gym.register_envs(gymnasium_robotics)
 
@@ -68,3 +77,73 @@ def test_the_push_frame_puts_the_object_at_0_the_goal_straight_ahead_and_left_at
     np.testing.assert_allclose(framed["object"], np.zeros((40, 3)), atol=1e-9)
     np.testing.assert_allclose(framed["point"], np.column_stack([distance[10:] / 2, np.full(40, 0.1), np.full(40, -0.2)]),
                                atol=1e-9)
+
+
+# --- Learning curves: a curve pools a method's seeds, so only runs of one code ---------------------
+A, B = "aaaaaaaaaaaa", "bbbbbbbbbbbb"
+
+
+@pytest.fixture
+def experiment(tmp_path, monkeypatch):
+    """An experiment tmp_path/exp of methods flat and hier, 3 seeds of 3 epochs each in a jobs file, and
+    the function that writes a log of it (code: the code_sha256 of its rows, None for a log older than
+    the column). plot.plt.close keeps each figure's legend labels in the list it yields."""
+    monkeypatch.setattr(jobs, "RESULTS", str(tmp_path))
+    monkeypatch.setattr(stats, "RESULTS", str(tmp_path))
+    monkeypatch.setattr(stats, "REPS", 100)
+    jobs.results_jobs.cache_clear()
+    lines = [f"exp/{m}/seed{k}.csv --env FetchPush-v4 --epochs 3 --eval-episodes 20 --seed {k}"
+             for m in ("flat", "hier") for k in range(3)]
+    (tmp_path / "jobs_exp.txt").write_text("\n".join(lines) + "\n")
+    legends, close = [], plot.plt.close
+
+    def keep_legend_and_close(figure) -> None:
+        legends.append([text.get_text() for text in figure.legends[0].get_texts()])
+        close(figure)
+    monkeypatch.setattr(plot.plt, "close", keep_legend_and_close)
+
+    def write_log(method: str, seed: int, code: str | None) -> None:
+        rows = [{"epoch": e, "env_steps": e * 50000, "success_rate": 0.1 * e, "wall_seconds": e * 60.0}
+                | ({"code_sha256": code} if code else {}) for e in range(1, 4)]
+        mhrl.write_csv(str(tmp_path / "exp" / method / f"seed{seed}.csv"), rows)
+    yield write_log, legends
+    jobs.results_jobs.cache_clear()
+
+
+def equivalences(tmp_path, *pairs: str) -> str:
+    path = tmp_path / "equivalences.txt"
+    path.write_text("# made up\n" + "".join(f"{pair} python mhrl.py --seed 0 --precision fp32\n" for pair in pairs))
+    return str(path)
+
+
+def test_a_method_whose_seeds_ran_different_unlisted_code_gets_no_curve_and_stderr_names_both(
+        experiment, tmp_path, capsys):
+    write_log, legends = experiment
+    for seed, code in enumerate([A, B, A]):
+        write_log("flat", seed, A)
+        write_log("hier", seed, code)
+    out, marked = plot.plot_curves(str(tmp_path / "exp"), equivalences(tmp_path))
+    assert os.path.getsize(out) > 0 and not marked
+    assert legends == [["Flat (3 seeds)", "chance, zero action (0.055)"]]  # the other method keeps its curve
+    assert capsys.readouterr().err == f"plot.py: exp hier: refused: runs of different code ({A} vs {B})\n"
+
+
+def test_seeds_of_code_that_results_equivalences_joins_make_one_curve(experiment, tmp_path, capsys):
+    write_log, legends = experiment
+    for seed, code in enumerate([A, B, A]):
+        write_log("flat", seed, A)
+        write_log("hier", seed, code)
+    plot.plot_curves(str(tmp_path / "exp"), equivalences(tmp_path))  # without the line: refused
+    plot.plot_curves(str(tmp_path / "exp"), equivalences(tmp_path, f"{B} {A}"))
+    assert "hier (3 seeds)" not in legends[0] and capsys.readouterr().err.count("refused") == 1
+    assert legends[1] == ["Flat (3 seeds)", "hier (3 seeds)", "chance, zero action (0.055)"]
+
+
+def test_the_curves_of_logs_older_than_the_provenance_column_are_drawn_and_marked(experiment, tmp_path, capsys):
+    write_log, legends = experiment
+    for seed in range(3):
+        write_log("flat", seed, None)
+        write_log("hier", seed, None)
+    _, marked = plot.plot_curves(str(tmp_path / "exp"), equivalences(tmp_path))
+    assert marked and legends == [["Flat (3 seeds) †", "hier (3 seeds) †", "chance, zero action (0.055)"]]
+    assert capsys.readouterr().err == ""
