@@ -149,7 +149,8 @@ def aggregate(equivalences: str = stats.EQUIVALENCES) -> tuple[list[str], dict[s
     return lines, scores
 
 
-def plot_curves(out: str = FIGURE) -> str:
+def plot_curves(out: str | None = None, equivalences: str = stats.EQUIVALENCES) -> str:
+    """The curves of every task; a method whose seeds ran different code gets no curve (stderr says so)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -161,13 +162,18 @@ def plot_curves(out: str = FIGURE) -> str:
             runs = logs.get(method, [])
             if not runs:
                 continue
+            try:
+                marked = stats.mark(runs, equivalences)
+            except stats.DifferentCode as refusal:
+                print(f"fig3.py: {task} {method}: {refusal}", file=sys.stderr)
+                continue
             length = stats.common_length(runs)
             iqm, low, high = stats.iqm_curve(np.stack([run["success_rate"][:length] for run in runs]))
             steps = runs[0]["env_steps"][:length]
             minutes = np.mean([run["wall_seconds"][:length] for run in runs], axis=0) / 60
             for axis, x in [(by_steps, steps), (by_minutes, minutes)]:
                 axis.plot(x, iqm, color=STYLES[method], marker="o", ms=2.5,
-                          label=f"{stats.label(method)} ({len(runs)} seed{'s' * (len(runs) != 1)})")
+                          label=f"{stats.label(method)} ({len(runs)} seed{'s' * (len(runs) != 1)}){marked}")
                 axis.fill_between(x, low, high, color=STYLES[method], alpha=0.15, lw=0)
         chance = stats.CHANCE[env]
         for axis in (by_steps, by_minutes):
@@ -188,12 +194,13 @@ def plot_curves(out: str = FIGURE) -> str:
     figure.suptitle("Fig. 3 on the five tasks, small worker (8 units): IQM over seeds of the success rate, "
                     "band its 95% CI (stratified bootstrap over seeds)", fontsize=10)
     figure.tight_layout()
+    out = out or FIGURE
     figure.savefig(out, dpi=110)
     plt.close(figure)
     return out
 
 
-def plot_aggregate(scores: dict[str, np.ndarray], out: str = AGGREGATE_FIGURE) -> str:
+def plot_aggregate(scores: dict[str, np.ndarray], out: str | None = None) -> str:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -212,6 +219,7 @@ def plot_aggregate(scores: dict[str, np.ndarray], out: str = AGGREGATE_FIGURE) -
     axis.grid(alpha=0.3)
     axis.legend(fontsize=8)
     figure.tight_layout()
+    out = out or AGGREGATE_FIGURE
     figure.savefig(out, dpi=120)
     plt.close(figure)
     return out

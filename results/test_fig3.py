@@ -90,3 +90,12 @@ def test_the_aggregate_waits_for_two_tasks_then_gives_the_iqm_across_tasks_and_p
     write("fig3/pointmaze", "flat", 1, 0.1, code=B)
     lines, scores = fig3.aggregate()
     assert not scores and "refused: runs of different code" in lines[0]
+
+
+def test_the_figure_leaves_out_a_method_whose_seeds_ran_different_code_and_says_so(logs, capsys):
+    write, write_task = logs
+    write_task("fig3/fetchpush")
+    write("fig3/fetchpush", "hier_reg0", 2, 0.2, code=B)
+    assert fig3.plot_curves().startswith(fig3.RESULTS)
+    err = capsys.readouterr().err
+    assert "fig3/fetchpush hier_reg0: refused: runs of different code" in err and "flat" not in err
