@@ -546,7 +546,7 @@ def planner_diagnostics(agent: Agent, episodes: list[dict], max_states: int = 50
     acted towards:
       bound_gap           mean of Q(z1^(N), z_g) - J: Eq. (9) applied N times says it is >= 0 for an
                           MRN critic, and 0 when the waypoints lie on a geodesic;
-      subgoal_to_goal     mean distance of the decoded subgoal D(z_w^(N)), as the worker gets it,
+      subgoal_to_goal     mean distance of the decoded subgoal D(z_w^(N)) planned from that state,
       subgoal_to_achieved from the goal and from the achieved goal of that state, in the env's units."""
     s, critic = agent.s, agent.critic
     raw_state = np.concatenate([e["state"][:, :-1].reshape(-1, e["state"].shape[-1]) for e in episodes])
@@ -557,7 +557,7 @@ def planner_diagnostics(agent: Agent, episodes: list[dict], max_states: int = 50
     state, goal, quadrant = agent.state_norm(raw_state), agent.goal_norm(raw_goal), agent.quadrant(raw_state)
     networks = (critic, agent.worker, agent.planner, agent.decoder)
     objective = planner_objective(*networks, state, goal, s.hops, quadrant)
-    _, subgoal = refine_waypoints(*networks, state, goal, s.hops, quadrant)  # as Agent.act gives it the worker
+    _, subgoal = refine_waypoints(*networks, state, goal, s.hops, quadrant)  # as Agent.plan makes it
     z1 = critic.encode_state_action(state, agent.worker(state, subgoal, quadrant))  # J's z1^(N)
     direct_q = -critic.latent_distance(z1, critic.encode_goal(state, goal))
     raw_subgoal = agent.goal_norm.denormalise(subgoal).numpy()
@@ -815,8 +815,8 @@ def run_episodes(agent: Agent, envs, info: EnvInfo, rng: np.random.Generator, ex
 
 def evaluate(agent: Agent, envs, info: EnvInfo, n_episodes: int, rng: np.random.Generator,
              episodes_out: Optional[list] = None) -> float:
-    """Success rate of n_episodes deterministic episodes (no exploration noise), replanning every
-    s.replan_every steps with plans s.plan_delay steps old. The episodes themselves are appended to
+    """Success rate of n_episodes deterministic episodes (no exploration noise); a hierarchy plans
+    every agent.s.replan_every steps, and acts on plans agent.s.plan_delay steps old. The episodes themselves are appended to
     episodes_out when one is given."""
     successes = []
     while len(successes) < n_episodes:
