@@ -168,7 +168,7 @@ def plot(rows: list[dict], envs: list[str], figure: str) -> None:
     import matplotlib.pyplot as plt
     import stats
     panels, axes = len(envs), None
-    fig, axes = plt.subplots(1, panels, figsize=(5.5 * panels, 4.2), squeeze=False)
+    fig, axes = plt.subplots(1, panels, figsize=(max(7.5, 5.5 * panels), 4.4), squeeze=False)
     for ax, env in zip(axes[0], envs):
         mine = [r for r in rows if r["env"] == env]
         flat = scores(mine, agent="flat")
@@ -178,16 +178,19 @@ def plot(rows: list[dict], envs: list[str], figure: str) -> None:
             if not ks:
                 continue
             cells = [stats.iqm_interval(scores(mine, agent="hier", replan_every=k, plan_delay=d)) for k in ks]
-            ax.plot(ks, [c[0] for c in cells], "o-", color=colour, label=f"hierarchy, D = {d}")
+            ax.plot(ks, [c[0] for c in cells], "o-", color=colour,
+                    label=f"hierarchy, D = {d} ({n_hier} checkpoint{'s' * (n_hier != 1)})")
             ax.fill_between(ks, [c[1] for c in cells], [c[2] for c in cells], color=colour, alpha=0.15)
         if len(flat):
             point, low, high = stats.iqm_interval(flat)
             ax.axhline(point, color="tab:blue", label=f"flat ({len(flat)} checkpoint{'s' * (len(flat) != 1)})")
             ax.axhspan(low, high, color="tab:blue", alpha=0.1)
+        if env in stats.CHANCE:
+            ax.axhline(stats.CHANCE[env], color="0.3", ls=":", lw=1.2, label=f"chance, zero action ({stats.CHANCE[env]:g})")
         ax.set_xscale("log")
         ax.set_xticks(KS, [str(k) for k in KS])
         ax.set_xlabel("K: a new subgoal every K steps (--replan-every)")
-        ax.set_ylabel(f"success rate, IQM over {n_hier} hierarchical checkpoint{'s' * (n_hier != 1)}")
+        ax.set_ylabel("success rate (IQM over checkpoints)")
         ax.set_title(env, fontsize=10)
         ax.set_ylim(-0.02, 1.02)
         ax.legend(fontsize=8)
