@@ -62,22 +62,22 @@ def precisions(runs: list[dict[str, np.ndarray]]) -> str:
 
 
 def table(equivalences: str = stats.EQUIVALENCES) -> list[str]:
-    lines = ["| task | budget | method | seeds | precision | final score: IQM [95% CI] | P(X > flat) [95% CI] "
-             "| X > flat | X > chance |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| task | budget | method | seeds | final score per seed | precision | final score: IQM [95% CI] "
+             "| P(X > flat) [95% CI] | X > flat | X > chance |", "|---|---|---|---|---|---|---|---|---|---|"]
     for task, (env, title) in TASKS.items():
         logs = task_logs(task)
         if not logs:
-            lines.append(f"| {title} | — | — | 0 | — | not run yet | — | — | — |")
+            lines.append(f"| {title} | — | — | 0 | — | — | not run yet | — | — | — |")
             continue
         chance = stats.CHANCE[env]
         scored = budget(next(iter(logs.values())))
         try:
             marked = stats.mark([run for runs in logs.values() for run in runs], equivalences)
         except stats.DifferentCode as refusal:
-            lines.append(f"| {title} | {scored} | all | — | — | **{refusal}** | — | — | — |")
+            lines.append(f"| {title} | {scored} | all | — | — | — | **{refusal}** | — | — | — |")
             continue
         if len({precisions(runs) for runs in logs.values()}) > 1:  # a task's comparison never mixes them
-            lines.append(f"| {title} | {scored} | all | — | mixed | **refused: runs of different precision** "
+            lines.append(f"| {title} | {scored} | all | — | — | mixed | **refused: runs of different precision** "
                          "| — | — | — |")
             continue
         flat = logs.get("flat", [])
@@ -86,7 +86,7 @@ def table(equivalences: str = stats.EQUIVALENCES) -> list[str]:
         for method in METHODS:
             runs = logs.get(method, [])
             if not runs:
-                lines.append(f"| {title} | {scored} | {stats.label(method)} | 0 | — | not run yet | — | — | — |")
+                lines.append(f"| {title} | {scored} | {stats.label(method)} | 0 | — | — | not run yet | — | — | — |")
                 continue
             scores = stats.final_scores(runs)
             ready = len(runs) >= stats.SEEDS_FOR_A_VERDICT
@@ -100,7 +100,8 @@ def table(equivalences: str = stats.EQUIVALENCES) -> list[str]:
                 else:
                     above_flat = "pending"
             above_chance = stats.verdict(">", interval[1:], (chance, chance)) + marked if ready else "pending"
-            lines.append(f"| {title} | {scored} | {stats.label(method)} | {len(runs)} | {precisions(runs)} | "
+            per_seed = ", ".join(f"{x:.3f}" for x in scores)
+            lines.append(f"| {title} | {scored} | {stats.label(method)} | {len(runs)} | {per_seed} | {precisions(runs)} | "
                          f"{score}{marked if ready else ''} | {versus_flat} | {above_flat} | {above_chance} |")
     return stats.with_note(lines)
 

@@ -54,7 +54,8 @@ def test_the_table_gives_each_method_its_interval_and_verdicts_and_says_what_has
     flat, reg0, reg1 = push
     assert "| 0.100 [" in flat and flat.endswith("| — | — | holds |")  # above FetchPush's chance, 0.055
     assert reg1.endswith("| holds | holds |") and "1.000 [1.000, 1.000]" in reg1
-    assert rows_of(lines, "FetchSlide") == ["| FetchSlide | — | — | 0 | — | not run yet | — | — | — |"]
+    assert rows_of(lines, "FetchSlide") == ["| FetchSlide | — | — | 0 | — | — | not run yet | — | — | — |"]
+    assert "| 3 | 0.600, 0.700, 0.650 | bf16 |" in reg1
 
 
 def test_a_method_with_fewer_than_three_seeds_is_pending(logs):
