@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import subprocess
 import sys
 
@@ -35,6 +36,7 @@ def test_measure_gives_a_row_per_k_and_d_for_a_hierarchy_one_for_flat_and_k1_d0_
     monkeypatch.setattr(edge_split, "TIMED_EPISODES", 1)
     table = tmp_path / "table.csv"
     assert edge_split.main(["measure", checkpoints["hier"], checkpoints["flat"], "--table", str(table)]) == 0
+    assert signal.getsignal(signal.SIGPIPE) == signal.SIG_IGN  # main leaves the test process's SIGPIPE alone
     rows = edge_split.read_table(str(table))
     hier = [r for r in rows if r["agent"] == "hier"]
     assert [(r["replan_every"], r["plan_delay"]) for r in hier] == [("1", "0"), ("1", "3"), ("5", "0"), ("5", "3")]
