@@ -135,8 +135,9 @@ def report(rows: list[dict], figure: str = FIGURE) -> list[str]:
             lines += [f"## {env}: {error}", ""]
             continue
         shown.append(env)
-        lines += [f"## {env}: {len(hier_runs)} hierarchical checkpoints ({', '.join(hier_runs)}), "
-                  f"{len(flat)} flat; trained by code {', '.join(codes)}; {EVAL_EPISODES} episodes each", "",
+        lines += [f"## {env}: {len(hier_runs)} hierarchical checkpoint{'s' * (len(hier_runs) != 1)} "
+                  f"({', '.join(hier_runs)}), {len(flat)} flat; trained by code {', '.join(codes)}; "
+                  f"{EVAL_EPISODES} episodes each", "",
                   "| K | D | bytes down / episode | collection steps/s | hierarchy: IQM [95% CI] | flat: IQM [95% CI] "
                   "| hierarchy > flat |", "|---|---|---|---|---|---|---|"]
         flat_interval = stats.iqm_interval(flat) if len(flat) else None
