@@ -1931,9 +1931,11 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
     finally:
         trainer.close()
     epoch = state["training"]["epoch"]
+    every = "at every step" if saved.replan_every == 1 else f"every {saved.replan_every} steps"
+    late = f", {saved.plan_delay} step{'s' * (saved.plan_delay != 1)} late" if saved.plan_delay else ""
+    planning = f", a plan {every}{late}" if (saved.replan_every, saved.plan_delay) != (1, 0) else ""  # Alg. 3: not said
     print(f"{saved.env} {saved.agent} agent, {saved.worker} worker, epoch {epoch}: "
-          f"success rate {success:.3f} over {saved.eval_episodes} episodes"
-          + (f", a plan every {saved.replan_every} steps, {saved.plan_delay} steps late" if saved.agent == "hier" else ""))
+          f"success rate {success:.3f} over {saved.eval_episodes} episodes{planning}")
     return 0
 
 
