@@ -816,11 +816,12 @@ def run_episodes(agent: Agent, envs, info: EnvInfo, rng: np.random.Generator, ex
 def evaluate(agent: Agent, envs, info: EnvInfo, n_episodes: int, rng: np.random.Generator,
              episodes_out: Optional[list] = None) -> float:
     """Success rate of n_episodes deterministic episodes (no exploration noise); a hierarchy plans
-    every agent.s.replan_every steps, and acts on plans agent.s.plan_delay steps old. The episodes themselves are appended to
-    episodes_out when one is given."""
+    every agent.s.replan_every steps and acts on plans agent.s.plan_delay steps old. The episodes
+    themselves are appended to episodes_out when one is given."""
     successes = []
     while len(successes) < n_episodes:
-        episodes, success = run_episodes(agent, envs, info, rng, False, agent.s.replan_every, agent.s.plan_delay)
+        episodes, success = run_episodes(agent, envs, info, rng, explore=False, replan_every=agent.s.replan_every,
+                                         plan_delay=agent.s.plan_delay)
         successes += list(success)
         if episodes_out is not None:
             episodes_out.append(episodes)
@@ -891,7 +892,8 @@ class Trainer:
         """Line 5: one episode in each env with the current policies and exploration noise, stored;
         the normalisers take their statistics from it."""
         with torch_threads(1):  # acting is tiny matmuls; leave the other cores to the envs
-            episodes, _ = run_episodes(self.agent, self.envs, self.info, self.rng, True, self.s.replan_every)
+            episodes, _ = run_episodes(self.agent, self.envs, self.info, self.rng, explore=True,
+                                       replan_every=self.s.replan_every)
         self.buffer.store(episodes)
         self.agent.update_normalisers(episodes, self.rng, self.reward_fn)
         self.env_steps += self.s.episodes * self.info.horizon
