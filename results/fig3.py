@@ -133,20 +133,17 @@ def aggregate(equivalences: str = stats.EQUIVALENCES) -> tuple[list[str], dict[s
     lines = [f"Over {len(tasks)} tasks ({names}), {scores['flat'].shape[0]} runs per task and method "
              f"(bootstrap: {stats.REPS} resamples, seed {stats.SEED}):", "",
              "| method | IQM across tasks [95% CI] | P(X > flat) over tasks [95% CI] |", "|---|---|---|"]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)  # rliable hands arch a RandomState
-        point, interval = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]),
-                                                     reps=stats.REPS, random_state=np.random.RandomState(stats.SEED))
-        for method in METHODS:
-            improvement = "—"
-            if method != "flat":
-                np.random.seed(stats.SEED)  # rliable's independent bootstrap draws from numpy's global generator
-                p, p_interval = rly.get_interval_estimates(
-                    {"x": [scores[method], scores["flat"]]},
-                    lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps=stats.REPS)
-                improvement = stats.fmt(p["x"][0], p_interval["x"][0, 0], p_interval["x"][1, 0])
-            lines.append(f"| {stats.label(method)} | {stats.fmt(point[method][0], interval[method][0, 0], interval[method][1, 0])} "
-                         f"| {improvement} |")
+    point, interval = stats.bootstrap(scores, lambda s: np.array([metrics.aggregate_iqm(s)]),
+                                      np.random.RandomState(stats.SEED))
+    for method in METHODS:
+        improvement = "—"
+        if method != "flat":
+            np.random.seed(stats.SEED)  # rliable's independent bootstrap draws from numpy's global generator
+            p, p_interval = stats.bootstrap({"x": [scores[method], scores["flat"]]},
+                                            lambda x, y: np.array([metrics.probability_of_improvement(x, y)]))
+            improvement = stats.fmt(p["x"][0], p_interval["x"][0, 0], p_interval["x"][1, 0])
+        lines.append(f"| {stats.label(method)} | {stats.fmt(point[method][0], interval[method][0, 0], interval[method][1, 0])} "
+                     f"| {improvement} |")
     return lines, scores
 
 

@@ -12,6 +12,7 @@ import jobs  # noqa: E402
 import laptop_targets  # noqa: E402
 import mhrl  # noqa: E402  (its write_csv writes the logs, as a run does)
 import stats  # noqa: E402
+from test_stats import equivalences  # an equivalences file of made-up hash pairs
 
 
 def test_a_run_scores_its_last_evaluation_within_30_minutes_and_the_table_judges_the_mean(tmp_path):
@@ -53,12 +54,6 @@ def targets(tmp_path, monkeypatch):
         mhrl.write_csv(tmp_path / "laptop_pointmaze" / method / f"seed{seed}.csv", rows)
     yield write_log
     jobs.results_jobs.cache_clear()
-
-
-def equivalences(tmp_path, *pairs: str) -> str:
-    path = tmp_path / "equivalences.txt"
-    path.write_text("# made up\n" + "".join(f"{pair} python mhrl.py --seed 0 --precision fp32\n" for pair in pairs))
-    return str(path)
 
 
 def row_of(lines: list[str], method: str) -> str:

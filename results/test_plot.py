@@ -16,6 +16,7 @@ import stats
 
 sys.path.insert(0, os.path.dirname(stats.RESULTS))
 import mhrl  # noqa: E402  (its write_csv writes the logs, as a run does)
+from test_stats import equivalences  # an equivalences file of made-up hash pairs
 
 gym.register_envs(gymnasium_robotics)
 
@@ -108,12 +109,6 @@ def experiment(tmp_path, monkeypatch):
         mhrl.write_csv(str(tmp_path / "exp" / method / f"seed{seed}.csv"), rows)
     yield write_log, legends
     jobs.results_jobs.cache_clear()
-
-
-def equivalences(tmp_path, *pairs: str) -> str:
-    path = tmp_path / "equivalences.txt"
-    path.write_text("# made up\n" + "".join(f"{pair} python mhrl.py --seed 0 --precision fp32\n" for pair in pairs))
-    return str(path)
 
 
 def test_a_method_whose_seeds_ran_different_unlisted_code_gets_no_curve_and_stderr_names_both(

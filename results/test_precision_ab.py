@@ -13,6 +13,7 @@ import stats
 
 sys.path.insert(0, os.path.dirname(stats.RESULTS))
 import mhrl  # noqa: E402  (its write_csv writes the logs, as a run does)
+from test_stats import equivalences  # an equivalences file of made-up hash pairs
 
 A, B = "aaaaaaaaaaaa", "bbbbbbbbbbbb"
 TASK = "pointmaze_hier_small"
@@ -38,12 +39,6 @@ def pairs(tmp_path, monkeypatch):
                 mhrl.write_csv(str(tmp_path / "precision_ab" / task / precision / f"seed{seed}.csv"), rows)
     yield write_pairs
     jobs.results_jobs.cache_clear()
-
-
-def equivalences(tmp_path, *pairs: str) -> str:
-    path = tmp_path / "equivalences.txt"
-    path.write_text("# made up\n" + "".join(f"{pair} python mhrl.py --seed 0 --precision fp32\n" for pair in pairs))
-    return str(path)
 
 
 def rows_of(printed: str, task: str) -> list[str]:
