@@ -46,8 +46,7 @@ STYLES = {"flat": "tab:blue", "hier_reg0": "tab:orange", "hier_reg1": "tab:green
 
 
 def task_logs(task: str) -> dict[str, list[dict[str, np.ndarray]]]:
-    folder = os.path.join(RESULTS, task)
-    return stats.experiment_logs(folder) if os.path.isdir(folder) else {}
+    return stats.experiment_logs(os.path.join(RESULTS, task))
 
 
 def budget(runs: list[dict[str, np.ndarray]]) -> str:

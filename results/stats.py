@@ -105,7 +105,7 @@ def method_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
     """Experiment folder -> {method: [log of each finished seed]}, methods in LABELS order. A log
     its job has not finished (a study still running, or stopped to be resumed) is left out."""
     logs = {}
-    for method in os.listdir(folder):
+    for method in os.listdir(folder) if os.path.isdir(folder) else []:  # a study not started has no folder
         paths = [p for p in sorted(glob.glob(os.path.join(folder, method, "seed*.csv"))) if finished_log(p)]
         if paths:
             logs[method] = [read_log(p) for p in paths]
@@ -308,7 +308,10 @@ class Claim:
 
 
 EXP1 = ["exp1_pointmaze_small", "exp1_pointmaze_laptop", "exp1_fetchpush_small",  # every folder of experiment 1
-        "exp1_fetchpush_authors"]
+        "exp1_fetchpush_authors",
+        # The campaign on main (results/fig3.py). FetchPickAndPlace, FetchSlide and EggRotate join when
+        # the seeds after their pilots are in results/jobs_fig3.txt.
+        "fig3/fetchpush", "fig3/pointmaze"]
 CLAIMS = [
     Claim("With a resource-constrained worker, the flat baseline consistently underperforms both "
           "hierarchical variants (Sec. 5.3.1, Fig. 3)",
@@ -356,14 +359,15 @@ def side(experiment: str, method: str, score: str) -> tuple[str, np.ndarray | No
 
 
 def budget(experiment: str) -> str:
-    """'PointMaze, 600k steps': the env and the env steps at which an experiment's runs are scored."""
+    """'FetchPush, 600k steps (`fig3/fetchpush`)': the env, the env steps at which an experiment's runs
+    are scored, and the folder of its logs (two experiments may share an env and a budget)."""
     folder = os.path.join(RESULTS, experiment)
-    env = "FetchPush" if "FetchPush" in env_of(folder) else "PointMaze"
+    env = env_of(folder).split("-v")[0].split("_")[0]  # 'FetchPush-v4' -> 'FetchPush', 'PointMaze_Medium...' -> 'PointMaze'
     logs = experiment_logs(folder)
     if not logs:
-        return f"{env}, {experiment}"
+        return f"{env} (`{experiment}`)"
     runs = next(iter(logs.values()))
-    return f"{env}, {int(runs[0]['env_steps'][-1]) // 1000}k steps"
+    return f"{env}, {int(runs[0]['env_steps'][-1]) // 1000}k steps (`{experiment}`)"
 
 
 def fmt(point: float, low: float, high: float) -> str:
@@ -380,7 +384,7 @@ def claims_table(equivalences: str = EQUIVALENCES) -> list[str]:
             row = f"| {claim.text if i == 0 else '〃'} | {budget(c.experiment)}: {names[0]} {c.relation} {names[1]} ({c.score}) |"
             seeds = {m: len(logs.get(m, [])) for m in {c.x, c.y} - {"chance"}}
             if min(seeds.values()) < SEEDS_FOR_A_VERDICT:  # a study still running: no interval yet
-                have = [names[k] if m == "chance" else f"{label(m)}: {seeds[m]} of {SEEDS_FOR_A_VERDICT} seeds finished"
+                have = [names[k] if m == "chance" else f"{label(m)}: {seeds[m]} seed{'s' * (seeds[m] != 1)} finished (a verdict needs {SEEDS_FOR_A_VERDICT})"
                         for k, m in enumerate((c.x, c.y))]
                 lines.append(f"{row} {have[0]} | {have[1]} | — | **pending** |")
                 continue

@@ -51,7 +51,7 @@ def test_every_method_a_claim_compares_has_committed_logs_and_every_experiment_a
                                if os.path.dirname(log) == os.path.realpath(os.path.join(folder, method))]
                     assert len(planned) >= stats.SEEDS_FOR_A_VERDICT, (c.experiment, method)
                 else:
-                    assert len(runs) == 3 and stats.common_length(runs) >= stats.LAST_EPOCHS
+                    assert stats.common_length(runs) >= stats.LAST_EPOCHS
 
 
 @pytest.fixture
@@ -106,7 +106,7 @@ def test_a_log_whose_job_has_not_finished_is_not_scored_and_its_comparisons_are_
     # The finished flat runs are not cut to the unfinished run's 2 epochs.
     assert stats.common_length(stats.experiment_logs(folder)["flat"]) == 3
     table = stats.claims_table(equivalences(tmp_path))
-    assert table[2].endswith("| — | **pending** |") and "1 of 3 seeds finished" in table[2]
+    assert table[2].endswith("| — | **pending** |") and "1 seed finished (a verdict needs 3)" in table[2]
     assert table[3].endswith("| **holds** |")  # 0.1 against chance 0.055, three seeds
     study("hier", 1, 0.9, A)
     study("hier", 2, 0.7, A)
