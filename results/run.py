@@ -4,6 +4,7 @@
     python results/run.py results/jobs.txt                       # a local Ray instance, one run per CPU
     python results/run.py results/jobs.txt --address HOST:6379   # an existing Ray cluster (or RAY_ADDRESS=...)
     python results/run.py results/jobs.txt --commit              # also git-commit each log as it finishes
+    python results/run.py results/jobs.txt --status              # what is finished, what resumes, what remains
 
 Each line of a jobs file is "<log> <mhrl.py flags>", the log's path relative to the jobs file's
 folder (results/ for the jobs files here); `#` starts a comment. Each job is a Ray task that needs
@@ -116,6 +117,19 @@ def run_job(source: str, job: Job, runs_dir: str):
 
 
 # --- The driver ----------------------------------------------------------------------------------
+def job_status(job: Job, log_text: str | None, runs_dir: str) -> str:
+    """One line of --status: finished (its log beside the jobs file has every epoch), resumable (its
+    checkpoint is in the runs folder, at the epoch of the log there; a job running now shows so once
+    its first epoch has saved), or not started."""
+    wanted = f"{job.minutes:g} min" if job.minutes is not None else f"{job.epochs} epochs"
+    if finished(job, log_text):
+        return f"finished     {job.log} ({log_rows(log_text)} epochs)"
+    if os.path.exists(os.path.join(runs_dir, job.name + ".pt")):
+        reached = log_rows(read_text(os.path.join(runs_dir, job.name + ".csv")))
+        return f"resumable    {job.log} (epoch {reached} of {wanted}; its checkpoint is in {runs_dir})"
+    return f"not started  {job.log} ({wanted})"
+
+
 def commit(path: str, message: str) -> str:
     """git add + commit of one file, under a lock shared by every runner of this repository (git
     refuses two commits at once). Returns git's complaint, or '' on success."""
@@ -191,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--retries", type=int, default=1, help="further tries of a failed job [1]")
     parser.add_argument("--dashboard", action="store_true",
                         help="start a local instance with Ray's dashboard (off: it costs a few seconds and some CPU)")
+    parser.add_argument("--status", action="store_true",
+                        help="list each job as finished, resumable or not started, and stop (no Ray, nothing run)")
     args = parser.parse_args(argv)
 
     jobs = read_jobs(args.jobs)
@@ -204,6 +220,12 @@ def main(argv: list[str] | None = None) -> int:
     texts = {job.name: read_text(log_path[job.name]) for job in jobs}
     status = Status(jobs, {job.name: log_rows(texts[job.name]) for job in jobs})
     todo = [job for job in jobs if not finished(job, texts[job.name])]
+    if args.status:
+        lines = [job_status(job, texts[job.name], runs_dir) for job in jobs]
+        print("\n".join(lines))
+        print(", ".join(f"{sum(line.startswith(state) for line in lines)} {state}"
+                        for state in ("finished", "resumable", "not started")))
+        return 0
     for job in jobs:
         if job not in todo:
             status.state[job.name] = "done"

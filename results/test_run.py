@@ -120,3 +120,22 @@ def test_sigint_stops_a_runner_started_with_sigint_ignored_as_a_background_job_o
     while still_running(str(tmp_path)) and time.time() < deadline:
         time.sleep(0.5)
     assert still_running(str(tmp_path)) == []
+
+
+def test_status_lists_finished_resumable_and_not_started_jobs_and_runs_nothing(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    (tmp_path / "jobs.txt").write_text(f"a/seed0.csv {TINY} --epochs 2\nb/seed0.csv {TINY} --epochs 3\n"
+                                       f"c/seed0.csv {TINY} --epochs 1\n")
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a/seed0.csv").write_text("epoch\n1\n2\n")  # finished: both epochs are beside the jobs file
+    (runs / "b-seed0.pt").write_bytes(b"")  # stopped after its first epoch, with its checkpoint
+    (runs / "b-seed0.csv").write_text("epoch\n1\n")
+    assert run.main([str(tmp_path / "jobs.txt"), "--runs-dir", str(runs), "--status"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "finished     a/seed0.csv (2 epochs)"
+    assert out[1].startswith("resumable    b/seed0.csv (epoch 1 of 3 epochs;")
+    assert out[2] == "not started  c/seed0.csv (1 epochs)"
+    assert out[3] == "1 finished, 1 resumable, 1 not started"
+    assert sorted(os.listdir(runs)) == ["b-seed0.csv", "b-seed0.pt"]  # nothing was run, no snapshot written
+
