@@ -46,6 +46,10 @@ EVAL_EPISODES = 100
 EVAL_SEED = 0          # the episodes: np.random.default_rng([EVAL_SEED, 2]), as `mhrl.py --eval` draws them
 TIMED_EPISODES = 3     # collection rounds (one episode in each env) timed per K
 FLOAT_BYTES = 4
+# A measurement alone keeps two cores at a load average of about 2 (its env processes); beside the two
+# runs of a campaign it reads 4-6, and its timings are then up to 4x slower. Only rows below this count
+# for the collection speed in the report.
+IDLE_LOAD = 3.0
 
 
 def sha256_12(path: str) -> str:
@@ -138,7 +142,7 @@ def report(rows: list[dict], figure: str = FIGURE) -> list[str]:
         lines += [f"## {env}: {len(hier_runs)} hierarchical checkpoint{'s' * (len(hier_runs) != 1)} "
                   f"({', '.join(hier_runs)}), {len(flat)} flat; trained by code {', '.join(codes)}; "
                   f"{EVAL_EPISODES} episodes each", "",
-                  "| K | D | bytes down / episode | collection steps/s | hierarchy: IQM [95% CI] | flat: IQM [95% CI] "
+                  "| K | D | bytes down / episode | collection steps/s (idle) | hierarchy: IQM [95% CI] | flat: IQM [95% CI] "
                   "| hierarchy > flat |", "|---|---|---|---|---|---|---|"]
         flat_interval = stats.iqm_interval(flat) if len(flat) else None
         for k in KS:
@@ -152,15 +156,21 @@ def report(rows: list[dict], figure: str = FIGURE) -> list[str]:
                 rule = (stats.verdict(">", hier_interval[1:], flat_interval[1:]) if enough
                         else f"pending ({len(hier)} and {len(flat)} checkpoints; a verdict needs "
                              f"{stats.SEEDS_FOR_A_VERDICT} each)")
-                steps = np.median([float(r["collection_steps_per_second"]) for r in cell])
-                lines.append(f"| {k} | {d} | {cell[0]['bytes_down_per_episode']} | {steps:.0f} | "
+                lines.append(f"| {k} | {d} | {cell[0]['bytes_down_per_episode']} | {idle_speed(cell)} | "
                              f"{stats.fmt(*hier_interval)} | "
                              f"{stats.fmt(*flat_interval) if flat_interval else '—'} | {rule} |")
-        lines.append("")
+        lines += [f"Collection steps/s (idle): the median over the checkpoints measured with a load average below "
+                  f"{IDLE_LOAD:g} (nothing else running), — where each ran beside other runs; flat: "
+                  f"{idle_speed([r for r in mine if r['agent'] == 'flat'])}.", ""]
     if shown:
         plot(rows, shown, figure)
         lines.append(f"figure: {os.path.relpath(figure, ROOT)}")
     return lines
+
+
+def idle_speed(rows: list[dict]) -> str:
+    idle = [float(r["collection_steps_per_second"]) for r in rows if float(r.get("load_average") or 0) < IDLE_LOAD]
+    return f"{np.median(idle):.0f}" if idle else "—"
 
 
 def plot(rows: list[dict], envs: list[str], figure: str) -> None:

@@ -84,3 +84,16 @@ def test_the_report_refuses_to_compare_checkpoints_trained_by_different_code(tmp
     lines = edge_split.report(rows, str(tmp_path / "figure.png"))
     assert any("refused: runs of different code" in line and "cccccccccccc" in line for line in lines)
     assert not any(line.endswith("| holds |") for line in lines)
+
+
+def test_the_reports_collection_speed_counts_only_checkpoints_measured_on_an_idle_machine(tmp_path):
+    rows = synthetic_rows([0.6, 0.7, 0.8], [0.1, 0.2, 0.15])
+    for row, (speed, load) in zip(rows, [("1000", "2.1"), ("300", "4.5"), ("1200", "2.3")]):
+        row.update(collection_steps_per_second=speed, load_average=load)
+    row_k1 = next(line for line in edge_split.report(rows, str(tmp_path / "f.png")) if line.startswith("| 1 | 0 |"))
+    assert row_k1.split(" | ")[3] == "1100"  # the median of the two idle ones; 300 was measured beside runs
+    for row in rows:
+        row["load_average"] = "4.5"
+    row_k1 = next(line for line in edge_split.report(rows, str(tmp_path / "f.png")) if line.startswith("| 1 | 0 |"))
+    assert row_k1.split(" | ")[3] == "—"
+
