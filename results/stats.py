@@ -307,10 +307,10 @@ class Claim:
     comparisons: list[Comparison]
 
 
-EXP1 = ["exp1_pointmaze_small", "exp1_pointmaze_laptop", "exp1_fetchpush_small",  # every folder of experiment 1
-        "exp1_fetchpush_authors",
-        # The campaign on main (results/fig3.py). FetchPickAndPlace, FetchSlide and EggRotate join when
-        # the seeds after their pilots are in results/jobs_fig3.txt.
+# Every folder of experiment 1 but exp1_fetchpush_authors, which fig3/fetchpush supersedes (the same
+# schedule, on main, with five seeds). The campaign on main (results/fig3.py): FetchPickAndPlace,
+# FetchSlide and EggRotate join when the seeds after their pilots are in results/jobs_fig3.txt.
+EXP1 = ["exp1_pointmaze_small", "exp1_pointmaze_laptop", "exp1_fetchpush_small",
         "fig3/fetchpush", "fig3/pointmaze"]
 CLAIMS = [
     Claim("With a resource-constrained worker, the flat baseline consistently underperforms both "
