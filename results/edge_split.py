@@ -75,7 +75,8 @@ def measure(checkpoint: str) -> list[dict]:
     s, info = trainer.s, trainer.info
     base = {"env": s.env, "run": os.path.basename(checkpoint).removesuffix(".pt"), "agent": s.agent,
             "worker": s.worker, "reg": s.lam, "seed": s.seed, "epoch": state["training"]["epoch"],
-            "env_steps": state["training"]["env_steps"], "preset": s.preset, "trained_precision": s.precision,
+            "env_steps": state["training"]["env_steps"], "preset": s.preset,
+            "trained_precision": mhrl.settings_from_checkpoint(state).precision,  # s.precision is the fp32 we measure in
             "run_code": state.get("provenance", {}).get("code_sha256", ""),
             "study_code": sha256_12(mhrl.__file__), "eval_episodes": EVAL_EPISODES, "eval_seed": EVAL_SEED,
             "horizon": info.horizon}

@@ -249,16 +249,17 @@ def push_frame(goal: np.ndarray, achieved: np.ndarray, **points: np.ndarray) -> 
 def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) -> None:
     """Where a hierarchical FetchPush agent's subgoals lie relative to the object and the goal: for
     each checkpoint, its evaluation episodes (the seeds of mhrl.py --eval) in the frame of push_frame,
-    seen from above and from the side; the medians are printed and in the titles."""
+    seen from above and from the side. The medians are in the titles, printed as a table, and kept
+    with the provenance of both codes (the one that trained, the one that measured) in a CSV beside
+    the figure (OUT.png -> OUT.csv), so that the table can be rechecked without the checkpoints."""
     sys.path.insert(0, ROOT)
     import mhrl
 
     figure, axes = plt.subplots(len(checkpoints), 2, figsize=(10, 3.6 * len(checkpoints)), squeeze=False)
-    print("| checkpoint | success | steps | goal ahead (m) | subgoal ahead (m) | subgoal across, abs (m) | "
-          "subgoal height (m) | subgoals below the table top |")
-    print("|---|---|---|---|---|---|---|---|")
+    rows = []
     for (top, side), path in zip(axes, checkpoints):
-        trainer = mhrl.load_trained(path, eval_episodes=n_episodes, threads=1)
+        state = mhrl.load_checkpoint(path)
+        trainer = mhrl.load_trained(path, state, eval_episodes=n_episodes, threads=1)
         try:
             if trainer.s.agent != "hier" or not trainer.s.env.startswith("FetchPush"):
                 raise SystemExit(f"fetch-subgoals: {path} is not a hierarchical FetchPush checkpoint")
@@ -275,7 +276,12 @@ def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) 
         name = os.path.basename(path)[:-3]
         medians = (np.median(goal[:, 0]), np.median(subgoal[:, 0]), np.median(np.abs(subgoal[:, 1])),
                    np.median(subgoal[:, 2]))
-        print(f"| {name} | {success:.2f} | {len(goal)} | " + " | ".join(f"{m:.3f}" for m in medians) + f" | {below:.2f} |")
+        rows.append({"checkpoint": name, "epoch": trainer.epoch, "precision": trainer.s.precision,
+                     "run_code": state.get("provenance", {}).get("code_sha256", ""),
+                     "study_code": mhrl.code_provenance()["code_sha256"], "episodes": n_episodes,
+                     "success": round(success, 4), "steps": len(goal),
+                     **{column: round(float(m), 4) for column, m in zip(FETCH_SUBGOAL_MEDIANS, medians)},
+                     "below_table_top": round(below, 4)})
         show = np.random.default_rng(0).permutation(len(goal))[:1500]
         for axis, (i, j), ylabel in [(top, (0, 1), "across (m)"), (side, (0, 2), "height above the goal (m)")]:
             axis.scatter(gripper[show, i], gripper[show, j], s=3, color="0.6", label="gripper")
@@ -301,7 +307,25 @@ def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) 
     figure.tight_layout(rect=(0, 0, 1, 1 - 0.7 / figure.get_figheight()))  # room for the two-line title
     figure.savefig(out, dpi=110)
     plt.close(figure)
-    print(f"wrote {out}")
+    table = os.path.splitext(out)[0] + ".csv"
+    mhrl.write_csv(table, rows)
+    print("\n".join(fetch_subgoal_table(rows)))
+    print(f"wrote {out} and {table}")
+
+
+FETCH_SUBGOAL_MEDIANS = ("goal_ahead_m", "subgoal_ahead_m", "subgoal_across_abs_m", "subgoal_height_m")
+
+
+def fetch_subgoal_table(rows: list[dict]) -> list[str]:
+    """The markdown table of results/README.md from the rows of plot_fetch_subgoals' CSV."""
+    lines = ["| checkpoint | trained by | success | steps | goal ahead (m) | subgoal ahead (m) | "
+             "subgoal across, abs (m) | subgoal height (m) | subgoals below the table top |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for row in rows:
+        medians = " | ".join(f"{float(row[column]):.3f}" for column in FETCH_SUBGOAL_MEDIANS)
+        lines.append(f"| {row['checkpoint']} | {row['run_code'] or 'unrecorded'} | {float(row['success']):.2f} | "
+                     f"{row['steps']} | {medians} | {float(row['below_table_top']):.2f} |")
+    return lines
 
 
 if __name__ == "__main__":

@@ -121,9 +121,12 @@ def job_status(job: Job, log_text: str | None, runs_dir: str) -> str:
     """One line of --status: finished (its log beside the jobs file has every epoch), resumable (its
     checkpoint is in the runs folder, at the epoch of the log there; a job running now shows so once
     its first epoch has saved), or not started."""
-    wanted = f"{job.minutes:g} min" if job.minutes is not None else f"{job.epochs} epochs"
+    def epochs(n) -> str:
+        return f"{n} epoch{'s' * (n != 1)}"
+
+    wanted = f"{job.minutes:g} min" if job.minutes is not None else epochs(job.epochs)
     if finished(job, log_text):
-        return f"finished     {job.log} ({log_rows(log_text)} epochs)"
+        return f"finished     {job.log} ({epochs(log_rows(log_text))})"
     if os.path.exists(os.path.join(runs_dir, job.name + ".pt")):
         reached = log_rows(read_text(os.path.join(runs_dir, job.name + ".csv")))
         return f"resumable    {job.log} (epoch {reached} of {wanted}; its checkpoint is in {runs_dir})"

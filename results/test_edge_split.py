@@ -21,10 +21,10 @@ TINY = ["--cycles", "2", "--episodes", "2", "--updates", "4", "--batch-size", "6
 def checkpoints(tmp_path_factory):
     folder = tmp_path_factory.mktemp("edge")
     paths = {}
-    for agent in ["hier", "flat"]:
+    for agent, precision in [("hier", "fp32"), ("flat", "bf16")]:  # bf16: the column says what trained
         paths[agent] = str(folder / f"{agent}.pt")
         subprocess.run([sys.executable, os.path.join(ROOT, "mhrl.py"), "--env", "FetchPush-v4", "--agent", agent,
-                        *TINY, "--save", paths[agent]], check=True, capture_output=True)
+                        *TINY, "--precision", precision, "--save", paths[agent]], check=True, capture_output=True)
     return paths
 
 
@@ -47,6 +47,7 @@ def test_measure_gives_a_row_per_k_and_d_for_a_hierarchy_one_for_flat_and_k1_d0_
             == (messages, messages * 3 * 4, messages * 25 * 4)
     assert hier[0]["collection_steps_per_second"] == hier[1]["collection_steps_per_second"]  # D: evaluation only
     assert all(r["study_code"] == edge_split.sha256_12(edge_split.mhrl.__file__) for r in rows)
+    assert {r["agent"]: r["trained_precision"] for r in rows} == {"hier": "fp32", "flat": "bf16"}  # measured in fp32
     for agent in ["hier", "flat"]:  # K = 1, D = 0 is the score `mhrl.py --eval` prints for the same episodes
         out = subprocess.run([sys.executable, os.path.join(ROOT, "mhrl.py"), "--eval", checkpoints[agent],
                               "--eval-episodes", "6", "--seed", "0", "--precision", "fp32", "--threads", "1"],

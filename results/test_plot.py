@@ -1,8 +1,11 @@
 """results/plot.py: the wall geometry behind the subgoal statistics (issue 'results/, second pass', Fig. 9),
-the push frame of the FetchPush subgoal figure, and the provenance rule of the learning curves."""
+the push frame of the FetchPush subgoal figure and the file its table is kept in, and the provenance
+rule of the learning curves."""
 from __future__ import annotations
 
+import csv
 import os
+import subprocess
 import sys
 
 import gymnasium as gym
@@ -142,3 +145,21 @@ def test_the_curves_of_logs_older_than_the_provenance_column_are_drawn_and_marke
     _, marked = plot.plot_curves(str(tmp_path / "exp"), equivalences(tmp_path))
     assert marked and legends == [["Flat (3 seeds) †", "hier (3 seeds) †", "chance, zero action (0.055)"]]
     assert capsys.readouterr().err == ""
+
+
+# --- Where the FetchPush subgoals lie: its table is kept in a file, with the codes that made it ---
+def test_the_fetch_subgoal_table_is_kept_beside_its_figure_with_the_training_and_measuring_code(tmp_path, capsys):
+    checkpoint = str(tmp_path / "hier.pt")
+    subprocess.run([sys.executable, os.path.join(plot.ROOT, "mhrl.py"), "--env", "FetchPush-v4", "--agent", "hier",
+                    "--cycles", "1", "--episodes", "2", "--updates", "2", "--batch-size", "32", "--eval-episodes", "2",
+                    "--epochs", "1", "--hidden", "16", "--threads", "1", "--vector", "sync", "--precision", "fp32",
+                    "--save", checkpoint], check=True, capture_output=True)
+    plot.plot_fetch_subgoals([checkpoint], str(tmp_path / "subgoals.png"), n_episodes=2)
+    with open(tmp_path / "subgoals.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    trained_by = mhrl.load_checkpoint(checkpoint)["provenance"]["code_sha256"]
+    assert [(r["checkpoint"], r["run_code"], r["study_code"], r["episodes"]) for r in rows] == \
+        [("hier", trained_by, mhrl.code_provenance()["code_sha256"], "2")]
+    assert 0 < int(rows[0]["steps"]) <= 2 * 50 and float(rows[0]["below_table_top"]) <= 1
+    printed = capsys.readouterr().out
+    assert "\n".join(plot.fetch_subgoal_table(rows)) in printed  # the README's table is the file's

@@ -135,7 +135,7 @@ def test_status_lists_finished_resumable_and_not_started_jobs_and_runs_nothing(t
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "finished     a/seed0.csv (2 epochs)"
     assert out[1].startswith("resumable    b/seed0.csv (epoch 1 of 3 epochs;")
-    assert out[2] == "not started  c/seed0.csv (1 epochs)"
+    assert out[2] == "not started  c/seed0.csv (1 epoch)"
     assert out[3] == "1 finished, 1 resumable, 1 not started"
     assert sorted(os.listdir(runs)) == ["b-seed0.csv", "b-seed0.pt"]  # nothing was run, no snapshot written
 
