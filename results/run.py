@@ -27,8 +27,10 @@ edited while a batch runs.
 from __future__ import annotations
 
 import argparse
+import csv
 import fcntl
 import hashlib
+import io
 import os
 import shlex
 import signal
@@ -150,32 +152,65 @@ def commit(path: str, message: str) -> str:
     return ""
 
 
+def configuration(job: Job) -> tuple[str, ...]:
+    """A job's flags but for its seed and epoch count: the runs that take as long per epoch."""
+    dropped = {i for i, flag in enumerate(job.flags) if flag in ("--seed", "--epochs")}
+    return tuple(flag for i, flag in enumerate(job.flags) if i not in dropped and i - 1 not in dropped)
+
+
 def duration(seconds: float) -> str:
     minutes = round(seconds / 60)
     return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{max(minutes, 1)} min"
 
 
 class Status:
-    """Counts and an ETA from the epochs finished since the start, on one line: rewritten in place
-    on a terminal, printed at most once a minute otherwise."""
+    """Counts and an ETA on one line: rewritten in place on a terminal, printed at most once a minute
+    otherwise. The ETA adds up, over the jobs still to run, the epochs each has left times its pace
+    (the wall seconds per epoch of its own log, else of the logs of its configuration: the same
+    flags but for --seed), shared among the runs going at once; jobs of a configuration with no
+    epoch timed yet are counted beside it, not guessed (an epoch of another env or agent can take a
+    tenfold different time)."""
 
-    def __init__(self, jobs: list[Job], rows: dict[str, int]):
-        self.jobs, self.rows, self.start_rows = jobs, rows, dict(rows)
+    def __init__(self, jobs: list[Job], texts: dict[str, str | None], slots: int = 1):
+        self.jobs, self.slots = jobs, slots
+        self.rows, self.seconds = {}, {}
+        for job in jobs:
+            self.update(job, texts[job.name])
         self.state = {job.name: "queued" for job in jobs}
-        self.start = time.monotonic()
         self.tty = sys.stdout.isatty()
         self.shown_at = -float("inf")
+
+    def update(self, job: Job, text: str | None) -> None:
+        """A job's log as it now is: its epochs and its training wall clock."""
+        rows = list(csv.DictReader(io.StringIO(text))) if text else []
+        self.rows[job.name] = len(rows)
+        self.seconds[job.name] = float(rows[-1].get("wall_seconds") or 0) if rows else 0.0
+
+    def pace(self, job: Job) -> float | None:
+        """Wall seconds per epoch: its own log's, else the mean of its configuration's logs."""
+        def mean_pace(names: list[str]) -> float | None:
+            known = [self.seconds[n] / self.rows[n] for n in names if self.rows[n] and self.seconds[n]]
+            return sum(known) / len(known) if known else None
+        return mean_pace([job.name]) or mean_pace([j.name for j in self.jobs if configuration(j) == configuration(job)])
 
     def line(self) -> str:
         count = {s: sum(v == s for v in self.state.values()) for s in ("done", "running", "queued", "failed")}
         by_epochs = [job for job in self.jobs if job.minutes is None]  # the others end by their clock
         total = sum(job.epochs or 0 for job in by_epochs)
         done_epochs = sum(min(self.rows[job.name], job.epochs or 0) for job in by_epochs)
-        left = sum(max(0, (job.epochs or 0) - self.rows[job.name]) for job in by_epochs
-                   if self.state[job.name] in ("running", "queued"))
-        gained = sum(max(0, self.rows[j.name] - self.start_rows[j.name]) for j in by_epochs)  # since the start
-        elapsed = time.monotonic() - self.start
-        eta = duration(left * elapsed / gained) if gained and left else "0 min" if not left else "after the first epoch"
+        to_run = [job for job in by_epochs if self.state[job.name] in ("running", "queued")
+                  and (job.epochs or 0) > self.rows[job.name]]
+        timed = [(job, self.pace(job)) for job in to_run]
+        untimed = sum(pace is None for _, pace in timed)
+        left = sum(((job.epochs or 0) - self.rows[job.name]) * pace for job, pace in timed if pace is not None)
+        if not to_run:
+            eta = "0 min"
+        elif untimed == len(to_run):
+            eta = "after the first epoch"
+        else:
+            eta = duration(left / max(1, min(self.slots, len(to_run) - untimed)))
+            if untimed:
+                eta += f" for {len(to_run) - untimed} jobs; {untimed} more, of configurations not yet timed"
         clocked = len(self.jobs) - len(by_epochs)
         return (f"{time.strftime('%H:%M')} | {count['done']}/{len(self.jobs)} done, {count['running']} running, "
                 f"{count['queued']} queued, {count['failed']} failed"
@@ -221,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
 
     log_path = {job.name: os.path.join(logs_dir, job.log) for job in jobs}
     texts = {job.name: read_text(log_path[job.name]) for job in jobs}
-    status = Status(jobs, {job.name: log_rows(texts[job.name]) for job in jobs})
+    status = Status(jobs, texts)
     todo = [job for job in jobs if not finished(job, texts[job.name])]
     if args.status:
         lines = [job_status(job, texts[job.name], runs_dir) for job in jobs]
@@ -245,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     # A background job of a non-interactive shell (`nohup run.py ... &` in a script) starts with SIGINT
     # ignored, and Python keeps it so: take it back, so that `kill -INT` stops the batch there too.
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    print(f"Ray: {int(ray.cluster_resources().get('CPU', 0))} CPUs, so as many runs at a time", flush=True)
+    status.slots = max(1, int(ray.cluster_resources().get("CPU", 0)))
+    print(f"Ray: {status.slots} CPUs, so as many runs at a time", flush=True)
     source_ref = ray.put(source)
     attempts = {job.name: 1 for job in todo}
     by_generator, host = {}, {}
@@ -271,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
                 text = event[1] if event[0] == "log" else event[3]
                 if text:
                     write_atomically(log_path[job.name], text)
-                    status.rows[job.name] = log_rows(text)
+                    status.update(job, text)
                 if event[0] == "log":
                     continue
                 del by_generator[generator]

@@ -94,8 +94,23 @@ def test_a_job_with_minutes_is_finished_by_its_clock_and_a_resume_gets_what_the_
     assert command[command.index("--minutes") + 1] == "10" and "--resume" in command
     fresh = run.mhrl_command("python", "mhrl.py", job, str(tmp_path / "new.csv"), str(tmp_path / "new.pt"))
     assert fresh[fresh.index("--minutes") + 1] == "30" and "--resume" not in fresh
-    line = run.Status([job], {job.name: 2}).line()
+    line = run.Status([job], {job.name: log}).line()
     assert "1 jobs end by --minutes" in line and "ETA" not in line  # no epoch count to make one from
+
+
+def test_the_eta_takes_each_jobs_pace_from_its_configuration_and_counts_untimed_ones_apart():
+    fetch = [jobs.Job(f"push/seed{k}.csv", ["--env", "FetchPush-v4", "--seed", str(k), "--epochs", "10"])
+             for k in range(3)]
+    maze = jobs.Job("maze/seed0.csv", ["--env", "PointMaze_Medium_Diverse_GR-v3", "--epochs", "50"])
+    texts = {fetch[0].name: "epoch,wall_seconds\n1,600\n2,1200\n",  # 10 min an epoch, 8 epochs left
+             fetch[1].name: None, fetch[2].name: None, maze.name: None}
+    status = run.Status([*fetch, maze], texts, slots=2)
+    assert status.pace(fetch[1]) == status.pace(fetch[0]) == 600  # the seed is not the configuration
+    assert status.pace(maze) is None
+    # (8 + 10 + 10) epochs of 10 min, two at a time: 140 min; the maze's pace is not guessed
+    assert "ETA 2 h 20 min for 3 jobs; 1 more, of configurations not yet timed" in status.line()
+    status.update(maze, "epoch,wall_seconds\n1,120\n")
+    assert status.line().endswith("ETA 3 h 09 min")  # and 49 epochs of 2 min
 
 
 def test_sigint_stops_a_runner_started_with_sigint_ignored_as_a_background_job_of_a_script_is(tmp_path):
