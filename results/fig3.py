@@ -1,7 +1,7 @@
 """Figure 3 of the paper on its five tasks (Sec. 5.3.1: with the small worker the hierarchy beats the
 flat agent), from the logs of results/fig3/<task>/<method>/seed<N>.csv (jobs: results/jobs_fig3*.txt).
 
-    python results/fig3.py     # the table, rliable's aggregate, results/fig3.png and results/fig3_aggregate.png
+    python results/fig3.py     # the table, rliable's aggregate, the pilots, results/fig3.png and fig3_aggregate.png
 
 The table: per task and method, the final score (mean success of the last stats.LAST_EPOCHS
 evaluations) as an IQM over seeds with its 95% interval, the verdicts of "X > flat" and "X > chance"
@@ -16,6 +16,14 @@ score exceeds tau), and P(hierarchy > flat) averaged over tasks, each with its 9
 
 The figure: one column per task, success against env steps (top) and wall minutes (bottom), the IQM
 over seeds with its 95% band, and the zero-action chance level.
+
+The pilots (issue item 4; fixed before any pilot ran): on each task of PILOTS, seed 0 of flat and of
+hier λ=1 at the authors' schedule. The hierarchy has *left chance* at the first epoch e at which its
+success (100 evaluation episodes) is at least the zero-action chance level + LEFT_CHANCE_BY, there
+and at the next evaluation: two in a row, so that one lucky evaluation does not count (0.05 is five
+more successes in 100 episodes than the zero action, and e.g. 5/100 has a 95% Clopper-Pearson lower
+end of 0.016). The seeds that follow run e + EPOCHS_PAST epochs (the issue: at least 4 past e). A
+pilot whose hierarchy has not left chance by its last epoch says so, with its minutes per epoch.
 """
 from __future__ import annotations
 
@@ -43,6 +51,9 @@ HIERARCHIES = ["hier_reg0", "hier_reg1"]
 FIGURE = os.path.join(RESULTS, "fig3.png")
 AGGREGATE_FIGURE = os.path.join(RESULTS, "fig3_aggregate.png")
 STYLES = {"flat": "tab:blue", "hier_reg0": "tab:orange", "hier_reg1": "tab:green"}
+PILOTS = ["fig3/pickandplace", "fig3/slide", "fig3/eggrotate"]
+LEFT_CHANCE_BY = 0.05  # success above the zero action's that counts as having left chance
+EPOCHS_PAST = 4        # epochs the seeds after a pilot run past the one where it left chance
 
 
 def task_logs(task: str) -> dict[str, list[dict[str, np.ndarray]]]:
@@ -222,11 +233,44 @@ def plot_aggregate(scores: dict[str, np.ndarray], out: str | None = None) -> str
     return out
 
 
+def left_chance(success: np.ndarray, chance: float) -> int | None:
+    """The first epoch (from 1) at which success >= chance + LEFT_CHANCE_BY there and at the next one."""
+    above = np.asarray(success) >= chance + LEFT_CHANCE_BY - 1e-9
+    return next((i + 1 for i in range(len(above) - 1) if above[i] and above[i + 1]), None)
+
+
+def pilots() -> list[str]:
+    """Per pilot task: both seed-0 curves, where the hierarchy left chance, and how long the seeds after
+    it run."""
+    lines = ["| task | chance | method | success at epochs 1, 2, ... (seed 0) | minutes per epoch | "
+             "hierarchy left chance at | epochs for the seeds that follow |", "|---|---|---|---|---|---|---|"]
+    for task in PILOTS:
+        env, title = TASKS[task]
+        logs = {method: runs[0] for method, runs in task_logs(task).items()
+                if method in ("flat", "hier_reg1") and runs}
+        if "hier_reg1" not in logs:
+            lines.append(f"| {title} | {stats.CHANCE[env]:g} | — | not run yet | — | — | — |")
+            continue
+        hier = logs["hier_reg1"]["success_rate"]
+        left = left_chance(hier, stats.CHANCE[env])
+        verdict = (f"epoch {left}" if left else f"not by epoch {len(hier)} (the last)")
+        follow = str(left + EPOCHS_PAST) if left else "—"
+        for method, run in logs.items():
+            curve = ", ".join(f"{x:.2f}" for x in run["success_rate"])
+            minutes = run["wall_seconds"][-1] / 60 / len(run["wall_seconds"])
+            mine = method == "hier_reg1"
+            lines.append(f"| {title} | {stats.CHANCE[env]:g} | {stats.label(method)} | {curve} | {minutes:.1f} | "
+                         f"{verdict if mine else ''} | {follow if mine else ''} |")
+    return lines
+
+
 def main() -> int:
     print("## Figure 3 on the five tasks\n")
     print("\n".join(table()) + "\n")
     lines, scores = aggregate()
     print("\n".join(lines) + "\n")
+    print("## The pilots\n")
+    print("\n".join(pilots()) + "\n")
     print(f"wrote {os.path.relpath(plot_curves(), stats.RESULTS)}")
     if scores:
         print(f"wrote {os.path.relpath(plot_aggregate(scores), stats.RESULTS)}")

@@ -100,3 +100,22 @@ def test_the_figure_leaves_out_a_method_whose_seeds_ran_different_code_and_says_
     assert fig3.plot_curves().startswith(fig3.RESULTS)
     err = capsys.readouterr().err
     assert "fig3/fetchpush hier_reg0: refused: runs of different code" in err and "flat" not in err
+
+
+def test_a_pilot_leaves_chance_at_the_first_of_two_evaluations_in_a_row_clear_of_it_and_sets_the_follow_up(
+        logs, tmp_path):
+    def write_curve(task: str, method: str, success: list[float]) -> None:
+        rows = [{"epoch": e, "env_steps": e * 50000, "updates": e * 2000, "success_rate": x,
+                 "wall_seconds": e * 420.0, "precision": "bf16", "code_sha256": A} for e, x in enumerate(success, 1)]
+        mhrl.write_csv(str(tmp_path / task / method / "seed0.csv"), rows)
+    # PickAndPlace, chance 0.025: 0.08 at epoch 2 alone is a lucky one; 0.075 and up from epoch 5 is not
+    write_curve("fig3/pickandplace", "hier_reg1", [0.02, 0.08, 0.03, 0.02, 0.075, 0.09, 0.2, 0.3])
+    write_curve("fig3/pickandplace", "flat", [0.02, 0.03, 0.03, 0.04, 0.03, 0.02, 0.03, 0.05])
+    write_curve("fig3/slide", "hier_reg1", [0.0, 0.01, 0.04, 0.06])  # never two in a row
+    lines = fig3.pilots()
+    pick_flat, pick_hier = rows_of(lines, "FetchPickAndPlace")  # in the order of every table
+    assert pick_hier.endswith("| 7.0 | epoch 5 | 9 |") and "Hierarchy + Reg." in pick_hier
+    assert "| 0.02, 0.03, 0.03, 0.04, 0.03, 0.02, 0.03, 0.05 | 7.0 |  |  |" in pick_flat
+    assert rows_of(lines, "FetchSlide")[0].endswith("| not by epoch 4 (the last) | — |")
+    assert rows_of(lines, "HandManipulateEggRotate") == ["| HandManipulateEggRotate | 0 | — | not run yet | — | — | — |"]
+    assert fig3.left_chance([0.05, 0.05], 0.0) == 1 and fig3.left_chance([0.049, 0.05], 0.0) is None
