@@ -1,7 +1,7 @@
 """Figures for results/ from the CSV logs of mhrl.py runs.
 
     python results/plot.py curves results/exp1_pointmaze_small ...   # -> results/exp1_pointmaze_small.png, ...
-    python results/plot.py subgoals CHECKPOINT.pt results/pointmaze_subgoals.png [--episodes 4 --measure 20]
+    python results/plot.py subgoals CHECKPOINT.pt results/pointmaze_subgoals.png [--episodes 4 --measure 20 --table CSV]
     python results/plot.py fetch-subgoals results/fetchpush_subgoals.png CHECKPOINT.pt ... [--episodes 50]
 
 An experiment folder holds one sub-folder per method, each with one CSV per seed (seed0.csv, ...).
@@ -20,6 +20,7 @@ stats.UNRECORDED_NOTE is printed once, after the figures.
 from __future__ import annotations
 
 import argparse
+import csv
 import os
 import signal
 import sys
@@ -159,14 +160,18 @@ def draw_maze(axis, maze) -> None:
     axis.set_yticks([])
 
 
-def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 20, snapshots: int = 3) -> None:
+def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 20, snapshots: int = 3,
+                  table: str | None = None) -> None:
     """Top-down PointMaze (the paper's Fig. 9) from a trained checkpoint: for `episodes` deterministic
     episodes (reset seeds 0, 1, ...), a row of `snapshots` time steps with the walls, the path so far and
-    the decoded waypoints; and, over `measure` episodes, the wall statistics printed and in the title."""
+    the decoded waypoints; and, over `measure` episodes, the wall statistics printed and in the title.
+    With `table` (a CSV), the statistics are also kept there as the checkpoint's row (replacing an
+    earlier one), with the code that trained it and the code that measured it."""
     sys.path.insert(0, ROOT)
     import mhrl
 
-    trainer = mhrl.load_trained(checkpoint)  # acts in its probe env, trainer.env: no envs to open
+    state = mhrl.load_checkpoint(checkpoint)
+    trainer = mhrl.load_trained(checkpoint, state)  # acts in its probe env, trainer.env: no envs to open
     try:
         if trainer.s.agent != "hier":
             raise SystemExit("subgoals: the checkpoint is of a flat agent, which proposes no subgoals")
@@ -180,6 +185,18 @@ def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 2
     measured = wall_statistics(maze, runs[:measure])
     print(f"{checkpoint}: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
                                         for k, v in measured.items()))
+    if table:
+        row = {"checkpoint": os.path.basename(checkpoint).removesuffix(".pt"), "epoch": trainer.epoch,
+               "env_steps": state["training"]["env_steps"], "precision": settings.precision,
+               "run_code": state.get("provenance", {}).get("code_sha256", ""),
+               "study_code": mhrl.code_provenance()["code_sha256"],
+               **{k: round(float(v), 4) if isinstance(v, float) else v for k, v in measured.items()}}
+        kept = []
+        if os.path.exists(table):
+            with open(table, newline="") as f:
+                kept = [r for r in csv.DictReader(f) if r["checkpoint"] != row["checkpoint"]]
+        mhrl.write_csv(table, kept + [row])
+        print(f"wrote its row in {table}")
 
     figure, axes = plt.subplots(episodes, snapshots, figsize=(3.3 * snapshots, 3.5 * episodes), squeeze=False)
     colours = ["tab:orange", "tab:blue", "tab:purple", "tab:brown"]
@@ -339,6 +356,7 @@ if __name__ == "__main__":
     subgoals.add_argument("out")
     subgoals.add_argument("--episodes", type=int, default=4, help="episodes drawn, a row each [4]")
     subgoals.add_argument("--measure", type=int, default=20, help="episodes the wall statistics count [20]")
+    subgoals.add_argument("--table", default=None, help="CSV to keep the statistics in, a row per checkpoint")
     fetch = commands.add_parser("fetch-subgoals", help="where the worker's subgoals lie, hierarchical FetchPush checkpoints")
     fetch.add_argument("out")
     fetch.add_argument("checkpoints", nargs="+")
@@ -348,6 +366,6 @@ if __name__ == "__main__":
         if any([plot_curves(folder)[1] for folder in args.folders]):  # a list: every figure is drawn
             print(stats.UNRECORDED_NOTE)
     elif args.command == "subgoals":
-        plot_subgoals(args.checkpoint, args.out, args.episodes, args.measure)
+        plot_subgoals(args.checkpoint, args.out, args.episodes, args.measure, table=args.table)
     else:
         plot_fetch_subgoals(args.checkpoints, args.out, args.episodes)

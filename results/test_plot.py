@@ -163,3 +163,19 @@ def test_the_fetch_subgoal_table_is_kept_beside_its_figure_with_the_training_and
     assert 0 < int(rows[0]["steps"]) <= 2 * 50 and float(rows[0]["below_table_top"]) <= 1
     printed = capsys.readouterr().out
     assert "\n".join(plot.fetch_subgoal_table(rows)) in printed  # the README's table is the file's
+
+
+def test_the_pointmaze_subgoal_statistics_are_kept_as_a_row_per_checkpoint_with_both_codes(tmp_path):
+    checkpoint, table = str(tmp_path / "maze.pt"), str(tmp_path / "subgoals.csv")
+    subprocess.run([sys.executable, os.path.join(plot.ROOT, "mhrl.py"), "--env", "PointMaze_Medium_Diverse_GR-v3",
+                    "--agent", "hier", "--cycles", "1", "--episodes", "2", "--updates", "2", "--batch-size", "32",
+                    "--eval-episodes", "2", "--epochs", "1", "--hidden", "16", "--threads", "1", "--vector", "sync",
+                    "--precision", "fp32", "--save", checkpoint], check=True, capture_output=True)
+    for _ in range(2):  # measuring a checkpoint again replaces its row
+        plot.plot_subgoals(checkpoint, str(tmp_path / "subgoals.png"), episodes=1, measure=2, table=table)
+    with open(table, newline="") as f:
+        rows = list(csv.DictReader(f))
+    trained_by = mhrl.load_checkpoint(checkpoint)["provenance"]["code_sha256"]
+    assert [(r["checkpoint"], r["run_code"], r["study_code"], r["episodes"]) for r in rows] == \
+        [("maze", trained_by, mhrl.code_provenance()["code_sha256"], "2")]
+    assert 0 <= float(rows[0]["waypoints_in_walls"]) <= 1 and 0 < float(rows[0]["map_in_walls"]) < 1
