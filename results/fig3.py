@@ -1,7 +1,8 @@
 """Figure 3 of the paper on its five tasks (Sec. 5.3.1: with the small worker the hierarchy beats the
 flat agent), from the logs of results/fig3/<task>/<method>/seed<N>.csv (jobs: results/jobs_fig3*.txt).
 
-    python results/fig3.py     # the table, rliable's aggregate, the pilots, results/fig3.png and fig3_aggregate.png
+    python results/fig3.py               # the table, rliable's aggregate, the pilots, results/fig3.png and fig3_aggregate.png
+    python results/fig3.py --follow-up   # the jobs-file lines of the seeds that follow the pilots
 
 The table: per task and method, the final score (mean success of the last stats.LAST_EPOCHS
 evaluations) as an IQM over seeds with its 95% interval, the verdicts of "X > flat" and "X > chance"
@@ -34,7 +35,8 @@ import warnings
 
 import numpy as np
 
-import stats  # results/stats.py, beside this file
+import jobs  # results/jobs.py, beside this file
+import stats  # results/stats.py
 from rliable import library as rly
 from rliable import metrics
 
@@ -264,7 +266,54 @@ def pilots() -> list[str]:
     return lines
 
 
-def main() -> int:
+def job_line(task: str, method: str, seed: int, epochs: int) -> str:
+    """A line of results/jobs_fig3.txt, as the pilots' lines are written."""
+    env = TASKS[task][0]
+    agent = ("--agent flat --worker small" if method == "flat" else
+             f"--agent hier --worker small --reg {method.removeprefix('hier_reg')}")
+    acting = "" if method == "flat" else " --flat-acting-every 1"
+    return (f"{task}/{method}/seed{seed}.csv --env {env} {agent} --epochs {epochs} --eval-episodes 100"
+            f"{acting} --seed {seed} --precision auto")
+
+
+def follow_up_jobs(seeds: int = 3) -> list[str]:
+    """The jobs-file lines of the seeds that follow the pilots: flat, hier λ=0 and hier λ=1 on seeds
+    0..seeds-1 to e + EPOCHS_PAST epochs, for each pilot whose hierarchy left chance at e. The pilots'
+    own two jobs (seed 0 of flat and λ=1) are not repeated when they already run that long, and are
+    given the new length (they resume) when they do not. λ=0 on PickAndPlace and Slide comes last, as
+    the issue orders."""
+    first, last = [], []
+    for task in PILOTS:
+        runs = task_logs(task)
+        if "hier_reg1" not in runs or "flat" not in runs:
+            first.append(f"# {task}: its pilot has not finished")
+            continue
+        left = left_chance(runs["hier_reg1"][0]["success_rate"], stats.CHANCE[TASKS[task][0]])
+        if left is None:
+            first.append(f"# {task}: the pilot's hierarchy did not leave chance; no seeds follow")
+            continue
+        epochs = left + EPOCHS_PAST
+        lines = {method: [job_line(task, method, k, epochs) for k in range(seeds)] for method in METHODS}
+        for method in ("flat", "hier_reg1"):  # the pilots' jobs
+            lines[method].pop(0)
+            pilot = jobs.results_jobs().get(os.path.realpath(os.path.join(RESULTS, task, method, "seed0.csv")))
+            if pilot is None or (pilot.epochs or 0) < epochs:
+                first.append(f"# {task}/{method}/seed0.csv: give it --epochs {epochs} (it resumes from its checkpoint)")
+        block = [f"# {task}: its pilot's hierarchy left chance at epoch {left}, so {epochs} epochs"]
+        block += [line for pair in zip(lines["flat"], lines["hier_reg1"]) for line in pair]
+        (last if task in ("fig3/pickandplace", "fig3/slide") else block).extend(lines["hier_reg0"])
+        first += block
+    return first + last
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--follow-up", action="store_true",
+                        help="print the jobs-file lines of the seeds that follow the pilots, and stop")
+    if parser.parse_args(argv).follow_up:
+        print("\n".join(follow_up_jobs()))
+        return 0
     print("## Figure 3 on the five tasks\n")
     print("\n".join(table()) + "\n")
     lines, scores = aggregate()

@@ -119,3 +119,34 @@ def test_a_pilot_leaves_chance_at_the_first_of_two_evaluations_in_a_row_clear_of
     assert rows_of(lines, "FetchSlide")[0].endswith("| not by epoch 4 (the last) | — |")
     assert rows_of(lines, "HandManipulateEggRotate") == ["| HandManipulateEggRotate | 0 | — | not run yet | — | — | — |"]
     assert fig3.left_chance([0.05, 0.05], 0.0) == 1 and fig3.left_chance([0.049, 0.05], 0.0) is None
+
+
+def test_the_follow_up_lines_are_the_pilots_lines_for_other_seeds_and_methods_and_put_pick_and_slide_lambda0_last(
+        logs, tmp_path, monkeypatch):
+    for line in open(os.path.join(os.path.dirname(fig3.__file__), "jobs_fig3.txt")):  # the real pilots' lines
+        if any(line.startswith(f"{task}/") for task in fig3.PILOTS):
+            log, flags = line.split(" ", 1)
+            task, method, seed = log.rsplit("/", 2)
+            epochs = int(flags.split("--epochs ")[1].split()[0])
+            assert fig3.job_line(task, method, int(seed[4:-4]), epochs) == line.strip()
+    (tmp_path / "jobs_fig3.txt").write_text(  # pilots of 16 epochs, EggRotate's of 4
+        "".join(fig3.job_line(t, m, 0, n) + "\n" for t, n in [("fig3/pickandplace", 16), ("fig3/slide", 16),
+                                                            ("fig3/eggrotate", 4)] for m in ("hier_reg1", "flat")))
+    jobs.results_jobs.cache_clear()
+    curves = {"fig3/pickandplace": [0.0, 0.1, 0.1], "fig3/slide": [0.0, 0.01, 0.0], "fig3/eggrotate": [0.2, 0.3, 0.3]}
+    for task, success in curves.items():  # 3 epochs a pilot: as if finished
+        for method in ("flat", "hier_reg1"):
+            rows = [{"epoch": e, "success_rate": x, "wall_seconds": 60.0 * e, "code_sha256": A}
+                    for e, x in enumerate(success if method == "hier_reg1" else [0.0] * 3, 1)]
+            mhrl.write_csv(str(tmp_path / task / method / "seed0.csv"), rows)
+    monkeypatch.setattr(jobs, "finished_log", lambda log: True)
+    monkeypatch.setattr(stats, "finished_log", lambda log: True)
+    lines = fig3.follow_up_jobs()
+    assert lines[0] == "# fig3/pickandplace: its pilot's hierarchy left chance at epoch 2, so 6 epochs"
+    assert lines[1:5] == [fig3.job_line("fig3/pickandplace", m, k, 6) for k in (1, 2) for m in ("flat", "hier_reg1")]
+    assert "# fig3/slide: the pilot's hierarchy did not leave chance; no seeds follow" in lines
+    egg = lines.index("# fig3/eggrotate: its pilot's hierarchy left chance at epoch 1, so 5 epochs")
+    assert lines[egg + 5: egg + 8] == [fig3.job_line("fig3/eggrotate", "hier_reg0", k, 5) for k in range(3)]
+    assert lines[-3:] == [fig3.job_line("fig3/pickandplace", "hier_reg0", k, 6) for k in range(3)]  # last
+    assert [line for line in lines if "give it --epochs" in line] == [  # only EggRotate's pilots are shorter
+        f"# fig3/eggrotate/{m}/seed0.csv: give it --epochs 5 (it resumes from its checkpoint)" for m in ("flat", "hier_reg1")]
