@@ -192,6 +192,7 @@ def plot_curves(out: str | None = None, equivalences: str = stats.EQUIVALENCES) 
             axis.set_ylim(-0.03, 1.03)
             if not logs:
                 axis.text(0.5, 0.5, "not run yet", ha="center", va="center", transform=axis.transAxes, color="0.4")
+                axis.set_xticks([])  # no axis to read: its range is not known yet
             else:
                 axis.legend(fontsize=7, loc="upper left")
         by_steps.set_title(title, fontsize=10)
