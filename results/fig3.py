@@ -28,6 +28,7 @@ pilot whose hierarchy has not left chance by its last epoch says so, with its mi
 """
 from __future__ import annotations
 
+import argparse
 import os
 import signal
 import sys
@@ -261,9 +262,9 @@ def pilots() -> list[str]:
         for method, run in logs.items():
             curve = ", ".join(f"{x:.2f}" for x in run["success_rate"])
             minutes = run["wall_seconds"][-1] / 60 / len(run["wall_seconds"])
-            mine = method == "hier_reg1"
+            is_hierarchy = method == "hier_reg1"
             lines.append(f"| {title} | {stats.CHANCE[env]:g} | {stats.label(method)} | {curve} | {minutes:.1f} | "
-                         f"{verdict if mine else ''} | {follow if mine else ''} |")
+                         f"{verdict if is_hierarchy else ''} | {follow if is_hierarchy else ''} |")
     return lines
 
 
@@ -308,7 +309,6 @@ def follow_up_jobs(seeds: int = 3) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--follow-up", action="store_true",
                         help="print the jobs-file lines of the seeds that follow the pilots, and stop")

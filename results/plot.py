@@ -160,6 +160,14 @@ def draw_maze(axis, maze) -> None:
     axis.set_yticks([])
 
 
+def codes(state: dict) -> dict:
+    """A measurement's provenance columns: the code that trained the checkpoint (its own record) and
+    the mhrl.py that measured it (results/README.md, "Provenance")."""
+    import mhrl
+    return {"run_code": state.get("provenance", {}).get("code_sha256", ""),
+            "study_code": mhrl.code_provenance()["code_sha256"]}
+
+
 def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 20, snapshots: int = 3,
                   table: str | None = None) -> None:
     """Top-down PointMaze (the paper's Fig. 9) from a trained checkpoint: for `episodes` deterministic
@@ -188,9 +196,7 @@ def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 2
     if table:
         row = {"checkpoint": os.path.basename(checkpoint).removesuffix(".pt"), "epoch": trainer.epoch,
                "env_steps": state["training"]["env_steps"], "precision": settings.precision,
-               "run_code": state.get("provenance", {}).get("code_sha256", ""),
-               "study_code": mhrl.code_provenance()["code_sha256"],
-               **{k: round(float(v), 4) if isinstance(v, float) else v for k, v in measured.items()}}
+               **codes(state), **{k: round(float(v), 4) if isinstance(v, float) else v for k, v in measured.items()}}
         kept = []
         if os.path.exists(table):
             with open(table, newline="") as f:
@@ -294,8 +300,7 @@ def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) 
         medians = (np.median(goal[:, 0]), np.median(subgoal[:, 0]), np.median(np.abs(subgoal[:, 1])),
                    np.median(subgoal[:, 2]))
         rows.append({"checkpoint": name, "epoch": trainer.epoch, "precision": trainer.s.precision,
-                     "run_code": state.get("provenance", {}).get("code_sha256", ""),
-                     "study_code": mhrl.code_provenance()["code_sha256"], "episodes": n_episodes,
+                     **codes(state), "episodes": n_episodes,
                      "success": round(success, 4), "steps": len(goal),
                      **{column: round(float(m), 4) for column, m in zip(FETCH_SUBGOAL_MEDIANS, medians)},
                      "below_table_top": round(below, 4)})
