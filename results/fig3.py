@@ -275,7 +275,7 @@ def job_line(task: str, method: str, seed: int, epochs: int) -> str:
              f"--agent hier --worker small --reg {method.removeprefix('hier_reg')}")
     acting = "" if method == "flat" else " --flat-acting-every 1"
     return (f"{task}/{method}/seed{seed}.csv --env {env} {agent} --epochs {epochs} --eval-episodes 100"
-            f"{acting} --seed {seed} --precision auto")
+            f"{acting} --seed {seed} --precision bf16")
 
 
 def follow_up_jobs(seeds: int = 3) -> list[str]:
