@@ -1193,14 +1193,25 @@ def use_matmul_precision(agent: Agent, precision: str) -> None:
                         layer.__class__ = BF16Linear if hidden else FP32Linear
 
 
-def cpu_has_amx_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
-    """The CPU flag of Intel's bf16 matrix engine (Sapphire Rapids and later). Without it, bf16
-    products are emulated and run ~50x slower than fp32 (AVX2-only CPUs)."""
+def cpu_flags(cpuinfo: str = "/proc/cpuinfo") -> set[str]:
+    """The CPU's feature flags, as Linux lists them; none elsewhere (no detection: fp32)."""
     try:
         with open(cpuinfo) as f:
-            return any(line.startswith("flags") and "amx_bf16" in line.split() for line in f)
+            return next((set(line.split()) for line in f if line.startswith("flags")), set())
     except OSError:
-        return False
+        return set()
+
+
+def cpu_has_amx_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """The CPU flag of Intel's bf16 matrix engine (Sapphire Rapids and later)."""
+    return "amx_bf16" in cpu_flags(cpuinfo)
+
+
+def cpu_has_bf16_products(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """bf16 products in hardware: AMX-BF16, or AVX512-BF16's dot products (AMD Zen 4 and later,
+    Intel Cooper Lake and later). Without either, bf16 products are emulated and run ~50x slower
+    than fp32 (AVX2-only CPUs). On an AMD EPYC with AVX512-BF16 a bf16 GEMM ran ~3x an fp32 one."""
+    return bool({"amx_bf16", "avx512_bf16"} & cpu_flags(cpuinfo))
 
 
 # Whether `auto` may pick bf16 on an AMX CPU: yes, because the A/B of results/precision_ab.py (3 seeds per
@@ -1868,8 +1879,9 @@ def main(argv: Optional[list[str]] = None) -> int:
             if state is not None:
                 settings = resumed_settings(settings, given, state)
             settings = claim_run_files(settings, state, held)
-            if settings.precision == "bf16" and not cpu_has_amx_bf16():
-                print("mhrl.py: warning: bf16 products on a CPU without AMX-BF16 run about 50x slower than fp32"
+            if settings.precision == "bf16" and not cpu_has_bf16_products():
+                print("mhrl.py: warning: bf16 products on a CPU without AMX-BF16 or AVX512-BF16 run about 50x slower "
+                      "than fp32"
                       + (" (the resumed run used bf16: give --precision fp32 to switch)" if state else ""),
                       file=sys.stderr)
             trainer = Trainer(settings)
@@ -2056,9 +2068,9 @@ def count_update_flops(trainer: Trainer) -> float:
 def benchmark(settings: Settings, given: set[str] = frozenset()) -> int:
     """One epoch per env at the given settings (a preset's schedule is that env family's); the
     figures are the CSV's timing columns. With --precision auto, each env is timed in fp32 and,
-    where the CPU has AMX-BF16, in bf16 too."""
+    where the CPU has bf16 products in hardware, in bf16 too."""
     if settings.precision == "auto":  # both where bf16 is fast: the figures that AUTO_PICKS_BF16 weighs
-        precisions = ["fp32", "bf16"] if cpu_has_amx_bf16() else ["fp32"]
+        precisions = ["fp32", "bf16"] if cpu_has_bf16_products() else ["fp32"]
     else:
         precisions = [settings.precision]
     # Every env's settings first, so that a wrong one is refused before any epoch runs.
@@ -2082,7 +2094,7 @@ def benchmark(settings: Settings, given: set[str] = frozenset()) -> int:
                      f"{gflop:6.2f} {gflop * row['updates'] / row['update_seconds']:7.1f}")
     print(f"\nbenchmark: --agent {settings.agent} --worker {settings.worker} --hops {settings.hops} "
           f"--reg {settings.lam:g}, {settings.preset} preset, {update_threads(settings)} torch threads"
-          + ("" if cpu_has_amx_bf16() else "; no AMX-BF16 here: fp32 only"))
+          + ("" if cpu_has_bf16_products() else "; no AMX-BF16 or AVX512-BF16 here: fp32 only"))
     for env, schedule in schedules.items():
         print(f"  {env}: {schedule}")
     print(f"{'env':34s} {'prec':>5s} {'epoch s':>7s} {'collect':>7s} {'update':>7s} {'eval':>6s} {'steps/s':>8s} "

@@ -1762,9 +1762,15 @@ def test_auto_precision_is_bf16_only_where_the_cpu_has_amx_bf16_and_the_evidence
     amd.write_text("processor\t: 0\nflags\t\t: fpu sse sse2 avx avx2 fma\n")
     sapphire = tmp_path / "sapphire"
     sapphire.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 amx_tile amx_int8 amx_bf16\n")
+    zen4 = tmp_path / "zen4"
+    zen4.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 avx512_vnni\n")
     assert not mhrl.cpu_has_amx_bf16(str(amd))
     assert mhrl.cpu_has_amx_bf16(str(sapphire))
+    assert not mhrl.cpu_has_amx_bf16(str(zen4))  # bf16 dot products, no matrix engine: auto stays fp32
     assert not mhrl.cpu_has_amx_bf16(str(tmp_path / "missing"))  # not Linux: no detection, fp32
+    # Where bf16 is not emulated (the warning's and --benchmark's test): AMX or AVX512-BF16, not AVX2 alone.
+    assert [mhrl.cpu_has_bf16_products(str(cpu)) for cpu in (amd, sapphire, zen4, tmp_path / "missing")] == \
+        [False, True, True, False]
     for evidence in [False, True]:  # AUTO_PICKS_BF16: whether results/precision_ab showed equal learning
         monkeypatch.setattr(mhrl, "AUTO_PICKS_BF16", evidence)
         for has_amx in [False, True]:
@@ -1775,6 +1781,7 @@ def test_auto_precision_is_bf16_only_where_the_cpu_has_amx_bf16_and_the_evidence
 
 def test_the_log_and_checkpoint_record_the_precision_used_and_a_resume_keeps_it(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(mhrl, "cpu_has_amx_bf16", lambda: False)  # auto resolves to fp32 here
+    monkeypatch.setattr(mhrl, "cpu_has_bf16_products", lambda: False)  # and bf16 would be emulated: the warning
     log, checkpoint = tmp_path / "run.csv", tmp_path / "run.pt"
     rc, out, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--epochs", "1", *TINY,
                                    "--log", str(log), "--save", str(checkpoint)])
@@ -1786,7 +1793,8 @@ def test_the_log_and_checkpoint_record_the_precision_used_and_a_resume_keeps_it(
                                    "--precision", "bf16", "--log", str(log2), "--save", str(checkpoint2)])
     assert rc == 0 and "bf16 products" in out
     rc, out, err = run_main(capsys, ["--resume", str(checkpoint2), "--epochs", "2"])
-    assert rc == 0 and "without AMX-BF16 run about 50x slower" in err and "--precision fp32 to switch" in err
+    assert rc == 0 and "without AMX-BF16 or AVX512-BF16 run about 50x slower" in err
+    assert "--precision fp32 to switch" in err
     assert [row["precision"] for row in read_csv(log2)] == ["bf16", "bf16"]
 
 
