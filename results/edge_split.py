@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import hashlib
 import math
 import os
 import signal
@@ -52,11 +51,6 @@ FLOAT_BYTES = 4
 IDLE_LOAD = 3.0
 
 
-def sha256_12(path: str) -> str:
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()[:12]
-
-
 def collection_steps_per_second(trainer: "mhrl.Trainer", replan_every: int) -> float:
     """Env steps per second of the checkpoint's own collection (exploration noise, its vector env)."""
     rng, envs, info = np.random.default_rng(1), trainer.envs, trainer.info
@@ -78,8 +72,8 @@ def measure(checkpoint: str) -> list[dict]:
             "env_steps": state["training"]["env_steps"], "preset": s.preset,
             "trained_precision": mhrl.settings_from_checkpoint(state).precision,  # s.precision is the fp32 we measure in
             "run_code": state.get("provenance", {}).get("code_sha256", ""),
-            "study_code": sha256_12(mhrl.__file__), "eval_episodes": EVAL_EPISODES, "eval_seed": EVAL_SEED,
-            "horizon": info.horizon}
+            "study_code": mhrl.code_provenance()["code_sha256"], "eval_episodes": EVAL_EPISODES,
+            "eval_seed": EVAL_SEED, "horizon": info.horizon}
     grid = [(k, d) for k in KS for d in DS] if s.agent == "hier" else [(1, 0)]
     rows = []
     try:

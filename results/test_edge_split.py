@@ -1,6 +1,7 @@
 """results/edge_split.py: the study's rows measure what they say, and its report applies the rules."""
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import signal
@@ -46,7 +47,9 @@ def test_measure_gives_a_row_per_k_and_d_for_a_hierarchy_one_for_flat_and_k1_d0_
         assert (int(r["messages_per_episode"]), int(r["bytes_down_per_episode"]), int(r["bytes_up_per_episode"])) \
             == (messages, messages * 3 * 4, messages * 25 * 4)
     assert hier[0]["collection_steps_per_second"] == hier[1]["collection_steps_per_second"]  # D: evaluation only
-    assert all(r["study_code"] == edge_split.sha256_12(edge_split.mhrl.__file__) for r in rows)
+    with open(edge_split.mhrl.__file__, "rb") as f:  # the study's code: the mhrl.py that measured
+        study_code = hashlib.sha256(f.read()).hexdigest()[:12]
+    assert all(r["study_code"] == study_code for r in rows)
     assert {r["agent"]: r["trained_precision"] for r in rows} == {"hier": "fp32", "flat": "bf16"}  # measured in fp32
     for agent in ["hier", "flat"]:  # K = 1, D = 0 is the score `mhrl.py --eval` prints for the same episodes
         out = subprocess.run([sys.executable, os.path.join(ROOT, "mhrl.py"), "--eval", checkpoints[agent],
