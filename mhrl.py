@@ -1210,7 +1210,7 @@ def cpu_has_amx_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
 def cpu_has_bf16_products(cpuinfo: str = "/proc/cpuinfo") -> bool:
     """bf16 products in hardware: AMX-BF16, or AVX512-BF16's dot products (AMD Zen 4 and later,
     Intel Cooper Lake and later). Without either, bf16 products are emulated and run ~50x slower
-    than fp32 (AVX2-only CPUs). On an AMD EPYC with AVX512-BF16 a bf16 GEMM ran ~3x an fp32 one."""
+    than fp32 (AVX2-only CPUs). On an AMD EPYC with AVX512-BF16 a bf16 GEMM ran ~3x as fast as an fp32 one."""
     return bool({"amx_bf16", "avx512_bf16"} & cpu_flags(cpuinfo))
 
 
