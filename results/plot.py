@@ -186,7 +186,10 @@ def plot_subgoals(checkpoint: str, out: str, episodes: int = 4, measure: int = 2
         maze = trainer.env.unwrapped.maze
         if maze is None:
             raise SystemExit("subgoals: needs a maze env")
-        runs = [subgoal_episode(trainer, seed) for seed in range(max(episodes, measure))]
+        # One thread, as Trainer.collect_cycle acts: batch-1 products on more threads than are free
+        # spin-wait (beside two campaign runs, 12x slower: 197 s against 17 s for one 600-step episode).
+        with mhrl.torch_threads(1):
+            runs = [subgoal_episode(trainer, seed) for seed in range(max(episodes, measure))]
     finally:
         trainer.close()
     settings = trainer.s
@@ -288,9 +291,10 @@ def plot_fetch_subgoals(checkpoints: list[str], out: str, n_episodes: int = 50) 
                 raise SystemExit(f"fetch-subgoals: {path} is not a hierarchical FetchPush checkpoint")
             trainer.open_envs()
             episodes: list[dict] = []
-            success = mhrl.evaluate(trainer.agent, trainer.eval_envs, trainer.info, n_episodes,
-                                    np.random.default_rng([trainer.s.seed, 2]), episodes)
-            steps = decoded_subgoals(trainer.agent, episodes)
+            with mhrl.torch_threads(1):  # as plot_subgoals acts
+                success = mhrl.evaluate(trainer.agent, trainer.eval_envs, trainer.info, n_episodes,
+                                        np.random.default_rng([trainer.s.seed, 2]), episodes)
+                steps = decoded_subgoals(trainer.agent, episodes)
             points = push_frame(steps["goal"], steps["achieved"], subgoal=steps["subgoal"], gripper=steps["state"][:, :3])
         finally:
             trainer.close()

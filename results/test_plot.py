@@ -12,6 +12,7 @@ import gymnasium as gym
 import gymnasium_robotics
 import numpy as np
 import pytest
+import torch
 
 import jobs
 import plot
@@ -148,13 +149,28 @@ def test_the_curves_of_logs_older_than_the_provenance_column_are_drawn_and_marke
 
 
 # --- Where the FetchPush subgoals lie: its table is kept in a file, with the codes that made it ---
-def test_the_fetch_subgoal_table_is_kept_beside_its_figure_with_the_training_and_measuring_code(tmp_path, capsys):
+def threads_when_called(monkeypatch, module, name: str) -> list[int]:
+    """The torch thread counts with which module.name is called, from a process that has two."""
+    torch.set_num_threads(2)
+    seen, function = [], getattr(module, name)
+
+    def recorded(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return function(*args, **kwargs)
+    monkeypatch.setattr(module, name, recorded)
+    return seen
+
+
+def test_the_fetch_subgoal_table_is_kept_beside_its_figure_with_the_training_and_measuring_code(
+        tmp_path, capsys, monkeypatch):
     checkpoint = str(tmp_path / "hier.pt")
     subprocess.run([sys.executable, os.path.join(plot.ROOT, "mhrl.py"), "--env", "FetchPush-v4", "--agent", "hier",
                     "--cycles", "1", "--episodes", "2", "--updates", "2", "--batch-size", "32", "--eval-episodes", "2",
                     "--epochs", "1", "--hidden", "16", "--threads", "1", "--vector", "sync", "--precision", "fp32",
                     "--save", checkpoint], check=True, capture_output=True)
+    acting_threads = threads_when_called(monkeypatch, mhrl, "evaluate")
     plot.plot_fetch_subgoals([checkpoint], str(tmp_path / "subgoals.png"), n_episodes=2)
+    assert acting_threads == [1]  # acts on one thread, as a run's collection does
     with open(tmp_path / "subgoals.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     trained_by = mhrl.load_checkpoint(checkpoint)["provenance"]["code_sha256"]
@@ -165,14 +181,16 @@ def test_the_fetch_subgoal_table_is_kept_beside_its_figure_with_the_training_and
     assert "\n".join(plot.fetch_subgoal_table(rows)) in printed  # the README's table is the file's
 
 
-def test_the_pointmaze_subgoal_statistics_are_kept_as_a_row_per_checkpoint_with_both_codes(tmp_path):
+def test_the_pointmaze_subgoal_statistics_are_kept_as_a_row_per_checkpoint_with_both_codes(tmp_path, monkeypatch):
     checkpoint, table = str(tmp_path / "maze.pt"), str(tmp_path / "subgoals.csv")
     subprocess.run([sys.executable, os.path.join(plot.ROOT, "mhrl.py"), "--env", "PointMaze_Medium_Diverse_GR-v3",
                     "--agent", "hier", "--cycles", "1", "--episodes", "2", "--updates", "2", "--batch-size", "32",
                     "--eval-episodes", "2", "--epochs", "1", "--hidden", "16", "--threads", "1", "--vector", "sync",
                     "--precision", "fp32", "--save", checkpoint], check=True, capture_output=True)
+    acting_threads = threads_when_called(monkeypatch, plot, "subgoal_episode")
     for _ in range(2):  # measuring a checkpoint again replaces its row
         plot.plot_subgoals(checkpoint, str(tmp_path / "subgoals.png"), episodes=1, measure=2, table=table)
+    assert acting_threads == [1] * 4  # one thread, as a run's collection acts (two threads beside runs: 12x slower)
     with open(table, newline="") as f:
         rows = list(csv.DictReader(f))
     trained_by = mhrl.load_checkpoint(checkpoint)["provenance"]["code_sha256"]
