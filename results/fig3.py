@@ -146,12 +146,10 @@ def aggregate(equivalences: str = stats.EQUIVALENCES) -> tuple[list[str], dict[s
     lines = [f"Over {len(tasks)} tasks ({names}), {scores['flat'].shape[0]} runs per task and method "
              f"(bootstrap: {stats.REPS} resamples, seed {stats.SEED}):", "",
              "| method | IQM across tasks [95% CI] | P(X > flat) over tasks [95% CI] |", "|---|---|---|"]
-    point, interval = stats.bootstrap(scores, lambda s: np.array([metrics.aggregate_iqm(s)]),
-                                      np.random.RandomState(stats.SEED))
+    point, interval = stats.bootstrap(scores, lambda s: np.array([metrics.aggregate_iqm(s)]))
     for method in METHODS:
         improvement = "—"
         if method != "flat":
-            np.random.seed(stats.SEED)  # rliable's independent bootstrap draws from numpy's global generator
             p, p_interval = stats.bootstrap({"x": [scores[method], scores["flat"]]},
                                             lambda x, y: np.array([metrics.probability_of_improvement(x, y)]))
             improvement = stats.fmt(p["x"][0], p_interval["x"][0, 0], p_interval["x"][1, 0])

@@ -26,7 +26,6 @@ import glob
 import os
 import re
 import signal
-import warnings
 
 import numpy as np
 import scipy.stats
@@ -251,17 +250,24 @@ def planner_excess(runs: list[dict[str, np.ndarray]]) -> np.ndarray:
 SCORES = {"final": final_scores, "early": early_scores, "excess": planner_excess}
 
 
-def bootstrap(score_dict: dict, func, random_state: np.random.RandomState | None = None):
-    """rliable's get_interval_estimates (95%, percentile method) with REPS resamples."""
-    with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch takes with a FutureWarning
-        warnings.simplefilter("ignore", FutureWarning)
-        return rly.get_interval_estimates(score_dict, func, reps=REPS, random_state=random_state)
+def bootstrap(score_dict: dict, func):
+    """rliable's get_interval_estimates (95%, percentile method) with REPS resamples, drawn from numpy's
+    global generator seeded with SEED for this call alone (its state is restored after). rliable's
+    bootstraps draw their indices with np.random.choice and ignore a random_state, so without the
+    reseed an interval would depend on the intervals computed before it: the same five FetchPush
+    seeds got [0.267, 0.800] as a claims-table row's first interval and [0.256, 0.800] after another."""
+    outside = np.random.get_state()
+    np.random.seed(SEED)
+    try:
+        return rly.get_interval_estimates(score_dict, func, reps=REPS)
+    finally:
+        np.random.set_state(outside)
 
 
 def iqm_interval(scores: np.ndarray) -> tuple[float, float, float]:
     """IQM over runs of one score per run, and its 95% stratified-bootstrap interval: (iqm, low, high)."""
     point, interval = bootstrap({"x": scores.reshape(-1, 1)},  # (runs, 1 task)
-                                lambda s: np.array([metrics.aggregate_iqm(s)]), np.random.RandomState(SEED))
+                                lambda s: np.array([metrics.aggregate_iqm(s)]))
     return float(point["x"][0]), float(interval["x"][0, 0]), float(interval["x"][1, 0])
 
 
@@ -269,13 +275,12 @@ def iqm_curve(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-epoch IQM over runs of curves (runs, epochs) and its 95% bootstrap band: (iqm, low, high)."""
     def iqm_per_epoch(s):  # s: (runs, 1 task, epochs); the same trimmed mean as aggregate_iqm, per epoch
         return scipy.stats.trim_mean(s.reshape(-1, s.shape[-1]), proportiontocut=0.25, axis=0)
-    point, interval = bootstrap({"x": curves[:, None, :]}, iqm_per_epoch, np.random.RandomState(SEED))
+    point, interval = bootstrap({"x": curves[:, None, :]}, iqm_per_epoch)
     return point["x"], interval["x"][0], interval["x"][1]
 
 
 def improvement_probability(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
     """P(X > Y) of rliable (Mann-Whitney over runs, ties count half) and its 95% interval: (p, low, high)."""
-    np.random.seed(SEED)  # rliable's independent bootstrap draws from numpy's global generator
     point, interval = bootstrap({"x>y": [x.reshape(-1, 1), y.reshape(-1, 1)]},
                                 lambda a, b: np.array([metrics.probability_of_improvement(a, b)]))
     return float(point["x>y"][0]), float(interval["x>y"][0, 0]), float(interval["x>y"][1, 0])
