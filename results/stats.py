@@ -312,11 +312,11 @@ class Claim:
     comparisons: list[Comparison]
 
 
-# Every folder of experiment 1 but exp1_fetchpush_authors, which fig3/fetchpush supersedes (the same
-# schedule, on main, with five seeds). The campaign on main (results/fig3.py): FetchPickAndPlace,
-# FetchSlide and EggRotate join when the seeds after their pilots are in results/jobs_fig3.txt.
-EXP1 = ["exp1_pointmaze_small", "exp1_pointmaze_laptop", "exp1_fetchpush_small",
-        "fig3/fetchpush", "fig3/pointmaze"]
+# Every folder of experiment 1 but the two that the campaign on main (results/fig3.py) supersedes with
+# the same schedule and at least three seeds of every method: exp1_fetchpush_authors (by fig3/fetchpush)
+# and exp1_pointmaze_laptop (by fig3/pointmaze). FetchPickAndPlace, FetchSlide and EggRotate join when
+# the seeds after their pilots are in results/jobs_fig3.txt.
+EXP1 = ["exp1_pointmaze_small", "exp1_fetchpush_small", "fig3/fetchpush", "fig3/pointmaze"]
 CLAIMS = [
     Claim("With a resource-constrained worker, the flat baseline consistently underperforms both "
           "hierarchical variants (Sec. 5.3.1, Fig. 3)",
