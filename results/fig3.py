@@ -32,7 +32,6 @@ import argparse
 import os
 import signal
 import sys
-import warnings
 
 import numpy as np
 
@@ -215,8 +214,7 @@ def plot_aggregate(scores: dict[str, np.ndarray], out: str | None = None) -> str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     taus = np.linspace(0.0, 1.0, 101)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)
+    with stats.seeded_resampling():
         profiles, bands = rly.create_performance_profile(scores, taus, reps=stats.REPS)
     figure, axis = plt.subplots(figsize=(5.5, 4))
     for method in METHODS:

@@ -20,6 +20,7 @@ their comparisons are computed and marked †.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import glob
@@ -250,18 +251,25 @@ def planner_excess(runs: list[dict[str, np.ndarray]]) -> np.ndarray:
 SCORES = {"final": final_scores, "early": early_scores, "excess": planner_excess}
 
 
-def bootstrap(score_dict: dict, func):
-    """rliable's get_interval_estimates (95%, percentile method) with REPS resamples, drawn from numpy's
-    global generator seeded with SEED for this call alone (its state is restored after). rliable's
-    bootstraps draw their indices with np.random.choice and ignore a random_state, so without the
-    reseed an interval would depend on the intervals computed before it: the same five FetchPush
-    seeds got [0.267, 0.800] as a claims-table row's first interval and [0.256, 0.800] after another."""
+@contextlib.contextmanager
+def seeded_resampling():
+    """rliable's bootstraps draw their indices from numpy's global generator (np.random.choice) and
+    ignore a random_state: the generator is seeded with SEED for the block and restored after it, so
+    that an interval depends on its scores only, not on the intervals computed before it (before
+    this, the same five FetchPush seeds got [0.267, 0.800] as one claims-table row's interval and
+    [0.256, 0.800] as another's)."""
     outside = np.random.get_state()
     np.random.seed(SEED)
     try:
-        return rly.get_interval_estimates(score_dict, func, reps=REPS)
+        yield
     finally:
         np.random.set_state(outside)
+
+
+def bootstrap(score_dict: dict, func):
+    """rliable's get_interval_estimates (95%, percentile method) with REPS resamples, seeded."""
+    with seeded_resampling():
+        return rly.get_interval_estimates(score_dict, func, reps=REPS)
 
 
 def iqm_interval(scores: np.ndarray) -> tuple[float, float, float]:
