@@ -255,9 +255,7 @@ SCORES = {"final": final_scores, "early": early_scores, "excess": planner_excess
 def seeded_resampling():
     """rliable's bootstraps draw their indices from numpy's global generator (np.random.choice) and
     ignore a random_state: the generator is seeded with SEED for the block and restored after it, so
-    that an interval depends on its scores only, not on the intervals computed before it (before
-    this, the same five FetchPush seeds got [0.267, 0.800] as one claims-table row's interval and
-    [0.256, 0.800] as another's)."""
+    that an interval depends on its scores only, not on the intervals computed before it."""
     outside = np.random.get_state()
     np.random.seed(SEED)
     try:

@@ -38,7 +38,6 @@ def test_probability_of_improvement_is_one_when_every_run_is_better_and_counts_t
     assert stats.improvement_probability(np.array([0.2, 0.2, 0.2]), np.array([0.2, 0.2, 0.2]))[0] == 0.5
 
 
-
 def test_an_interval_depends_on_its_scores_only_not_on_the_intervals_computed_before_it():
     """rliable resamples with numpy's global generator: each bootstrap reseeds it, and restores it."""
     five = np.array([0.640, 0.607, 0.080, 0.837, 0.727])  # FetchPush lambda=0, where two tables disagreed
@@ -49,6 +48,7 @@ def test_an_interval_depends_on_its_scores_only_not_on_the_intervals_computed_be
     assert stats.iqm_interval(five) == first
     assert stats.improvement_probability(five, five - 0.1) == stats.improvement_probability(five, five - 0.1)
     assert (np.random.get_state()[1] == outside).all()  # the caller's generator is left as it was
+
 
 def test_every_method_a_claim_compares_has_committed_logs_and_every_experiment_a_chance_level():
     """Three finished seeds each side, or, for a study still running, three seeds in a jobs file."""
