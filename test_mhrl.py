@@ -1548,7 +1548,19 @@ def start_long_run(folder, vector: str) -> subprocess.Popen:
                              "--vector", vector, "--epochs", "1000", "--log", str(folder / "run.csv"),
                              "--save", str(folder / "run.pt")],
                             cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, env={**os.environ, "PYTHONFAULTHANDLER": "1"})
+
+
+def communicate_or_show_where_it_waits(process: subprocess.Popen, timeout: float) -> tuple[str, str]:
+    """process.communicate(timeout), but a run still there at the end is sent SIGABRT, on which
+    Python's faulthandler (PYTHONFAULTHANDLER, set by start_long_run) prints every thread's stack
+    to stderr: the test fails with the line the run was waiting on, not only with a timeout."""
+    try:
+        return process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.kill(process.pid, signal.SIGABRT)
+        _, err = process.communicate(timeout=30)
+        raise AssertionError(f"the run was still there {timeout} s after the signal; its stacks:\n{err}") from None
 
 
 def wait_for_first_epoch(process: subprocess.Popen, log) -> None:
@@ -1637,7 +1649,7 @@ def test_interrupted_runs_stop_cleanly_and_resume_as_if_never_interrupted(tmp_pa
             else:
                 os.kill(process.pid, signum)
         for (vector, signum), (folder, process, children) in runs.items():
-            _, err = process.communicate(timeout=60)
+            _, err = communicate_or_show_where_it_waits(process, timeout=60)
             assert process.returncode == 128 + signum, (vector, err)
             assert signum.name in one_error_line(err) and "intact" in err, (vector, err)
             assert within(5, lambda: not any(alive(pid) for pid in children)), [parent_of(pid) for pid in children]

@@ -149,9 +149,17 @@ def test_the_curves_of_logs_older_than_the_provenance_column_are_drawn_and_marke
 
 
 # --- Where the FetchPush subgoals lie: its table is kept in a file, with the codes that made it ---
-def threads_when_called(monkeypatch, module, name: str) -> list[int]:
-    """The torch thread counts with which module.name is called, from a process that has two."""
+@pytest.fixture
+def two_torch_threads():
+    """For one test, torch's thread count as a two-core user's process has it; restored afterwards."""
+    previous = torch.get_num_threads()
     torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(previous)
+
+
+def threads_when_called(monkeypatch, module, name: str) -> list[int]:
+    """The torch thread counts with which module.name is called."""
     seen, function = [], getattr(module, name)
 
     def recorded(*args, **kwargs):
@@ -162,7 +170,7 @@ def threads_when_called(monkeypatch, module, name: str) -> list[int]:
 
 
 def test_the_fetch_subgoal_table_is_kept_beside_its_figure_with_the_training_and_measuring_code(
-        tmp_path, capsys, monkeypatch):
+        tmp_path, capsys, monkeypatch, two_torch_threads):
     checkpoint = str(tmp_path / "hier.pt")
     subprocess.run([sys.executable, os.path.join(plot.ROOT, "mhrl.py"), "--env", "FetchPush-v4", "--agent", "hier",
                     "--cycles", "1", "--episodes", "2", "--updates", "2", "--batch-size", "32", "--eval-episodes", "2",
@@ -181,7 +189,8 @@ def test_the_fetch_subgoal_table_is_kept_beside_its_figure_with_the_training_and
     assert "\n".join(plot.fetch_subgoal_table(rows)) in printed  # the README's table is the file's
 
 
-def test_the_pointmaze_subgoal_statistics_are_kept_as_a_row_per_checkpoint_with_both_codes(tmp_path, monkeypatch):
+def test_the_pointmaze_subgoal_statistics_are_kept_as_a_row_per_checkpoint_with_both_codes(
+        tmp_path, monkeypatch, two_torch_threads):
     checkpoint, table = str(tmp_path / "maze.pt"), str(tmp_path / "subgoals.csv")
     subprocess.run([sys.executable, os.path.join(plot.ROOT, "mhrl.py"), "--env", "PointMaze_Medium_Diverse_GR-v3",
                     "--agent", "hier", "--cycles", "1", "--episodes", "2", "--updates", "2", "--batch-size", "32",
