@@ -16,7 +16,9 @@ method, n the smallest count among them), the performance profile (the fraction 
 score exceeds tau), and P(hierarchy > flat) averaged over tasks, each with its 95% interval.
 
 The figure: one column per task, success against env steps (top) and wall minutes (bottom), the IQM
-over seeds with its 95% band, and the zero-action chance level.
+over seeds with its 95% band to the epoch every run of the task reached, and the zero-action chance
+level. A run that went on past that epoch (a pilot, before its follow-up seeds ran fewer epochs)
+continues as a thin dashed line of its own.
 
 The pilots (issue item 4; fixed before any pilot ran): on each task of PILOTS, seed 0 of flat and of
 hier λ=1 at the authors' schedule. The hierarchy has *left chance* at the first epoch e at which its
@@ -58,8 +60,11 @@ LEFT_CHANCE_BY = 0.05  # success above the zero action's that counts as having l
 EPOCHS_PAST = 4        # epochs the seeds after a pilot run past the one where it left chance
 
 
-def task_logs(task: str) -> dict[str, list[dict[str, np.ndarray]]]:
-    return stats.experiment_logs(os.path.join(RESULTS, task))
+def task_logs(task: str, cut: bool = True) -> dict[str, list[dict[str, np.ndarray]]]:
+    """{method: finished runs} of a task, each cut to the epochs every run of the task reached (what
+    the table scores), or whole (the pilots' report, and a run's own epochs past that in the figure)."""
+    folder = os.path.join(RESULTS, task)
+    return stats.experiment_logs(folder) if cut else stats.method_logs(folder)
 
 
 def budget(runs: list[dict[str, np.ndarray]]) -> str:
@@ -165,7 +170,8 @@ def plot_curves(out: str | None = None, equivalences: str = stats.EQUIVALENCES) 
     figure, axes = plt.subplots(2, len(TASKS), figsize=(4.2 * len(TASKS), 7.2), squeeze=False)
     for column, (task, (env, title)) in enumerate(TASKS.items()):
         by_steps, by_minutes = axes[0, column], axes[1, column]
-        logs = task_logs(task)
+        logs = task_logs(task, cut=False)
+        length = min((stats.common_length(runs) for runs in logs.values()), default=0)  # the table's budget
         for method in METHODS:
             runs = logs.get(method, [])
             if not runs:
@@ -175,7 +181,6 @@ def plot_curves(out: str | None = None, equivalences: str = stats.EQUIVALENCES) 
             except stats.DifferentCode as refusal:
                 print(f"fig3.py: {task} {method}: {refusal}", file=sys.stderr)
                 continue
-            length = stats.common_length(runs)
             iqm, low, high = stats.iqm_curve(np.stack([run["success_rate"][:length] for run in runs]))
             steps = runs[0]["env_steps"][:length]
             minutes = np.mean([run["wall_seconds"][:length] for run in runs], axis=0) / 60
@@ -183,6 +188,13 @@ def plot_curves(out: str | None = None, equivalences: str = stats.EQUIVALENCES) 
                 axis.plot(x, iqm, color=STYLES[method], marker="o", ms=2.5,
                           label=f"{stats.label(method)} ({len(runs)} seed{'s' * (len(runs) != 1)}){marked}")
                 axis.fill_between(x, low, high, color=STYLES[method], alpha=0.15, lw=0)
+            longer = [run for run in runs if len(run["success_rate"]) > length]
+            for k, run in enumerate(longer):
+                tail = slice(length - 1, None)  # from the last common epoch on, so that the lines join
+                label = f"{stats.label(method)}: {len(longer)} seed{'s' * (len(longer) != 1)} past epoch {length}"
+                for axis, x in [(by_steps, run["env_steps"]), (by_minutes, run["wall_seconds"] / 60)]:
+                    axis.plot(x[tail], run["success_rate"][tail], color=STYLES[method], ls="--", lw=0.9,
+                              label=label if k == 0 else "_nolegend_")
         chance = stats.CHANCE[env]
         for axis in (by_steps, by_minutes):
             axis.axhline(chance, color="0.3", ls=":", lw=1.2, label=f"chance ({chance:g})")
@@ -246,7 +258,7 @@ def pilots() -> list[str]:
              "hierarchy left chance at | epochs for the seeds that follow |", "|---|---|---|---|---|---|---|"]
     for task in PILOTS:
         env, title = TASKS[task]
-        logs = {method: runs[0] for method, runs in task_logs(task).items()
+        logs = {method: runs[0] for method, runs in task_logs(task, cut=False).items()
                 if method in ("flat", "hier_reg1") and runs}
         if "hier_reg1" not in logs:
             lines.append(f"| {title} | {stats.CHANCE[env]:g} | — | not run yet | — | — | — |")
@@ -282,7 +294,7 @@ def follow_up_jobs(seeds: int = 3) -> list[str]:
     the issue orders."""
     first, last = [], []
     for task in PILOTS:
-        runs = task_logs(task)
+        runs = task_logs(task, cut=False)
         if "hier_reg1" not in runs or "flat" not in runs:
             first.append(f"# {task}: its pilot has not finished")
             continue

@@ -150,3 +150,34 @@ def test_the_follow_up_lines_are_the_pilots_lines_for_other_seeds_and_methods_an
     assert lines[-3:] == [fig3.job_line("fig3/pickandplace", "hier_reg0", k, 6) for k in range(3)]  # last
     assert [line for line in lines if "give it --epochs" in line] == [  # only EggRotate's pilots are shorter
         f"# fig3/eggrotate/{m}/seed0.csv: give it --epochs 5 (it resumes from its checkpoint)" for m in ("flat", "hier_reg1")]
+
+
+def test_a_pilot_longer_than_its_follow_ups_is_scored_at_their_length_and_drawn_and_reported_whole(
+        logs, tmp_path, monkeypatch):
+    def write_curve(method: str, seed: int, success: list[float]) -> None:
+        rows = [{"epoch": e, "env_steps": e * 50000, "updates": e * 2000, "success_rate": x,
+                 "wall_seconds": e * 420.0, "precision": "bf16", "code_sha256": A} for e, x in enumerate(success, 1)]
+        mhrl.write_csv(str(tmp_path / "fig3/pickandplace" / method / f"seed{seed}.csv"), rows)
+    write_curve("hier_reg1", 0, [0.02, 0.1, 0.2, 0.3, 0.9, 0.9])  # the pilot, 6 epochs
+    write_curve("flat", 0, [0.02] * 6)
+    for seed in (1, 2):  # the seeds after it, 3 epochs
+        write_curve("hier_reg1", seed, [0.02, 0.1, 0.2])
+        write_curve("flat", seed, [0.02] * 3)
+    for method in ("hier_reg0",):
+        for seed in range(3):
+            write_curve(method, seed, [0.02, 0.05, 0.1])
+    reg1 = rows_of(fig3.table(), "FetchPickAndPlace")[2]
+    assert "(3 epochs)" in reg1 and "| 0.107, 0.107, 0.107 |" in reg1  # epochs 1-3: not the pilot's 0.9 after
+    assert "| 0.02, 0.10, 0.20, 0.30, 0.90, 0.90 |" in rows_of(fig3.pilots(), "FetchPickAndPlace")[1]
+
+    import matplotlib.pyplot as plt
+    kept = []
+    monkeypatch.setattr(plt, "close", kept.append)
+    fig3.plot_curves()
+    by_steps = kept[0].axes[0]  # FetchPickAndPlace's env-steps panel
+    dashed = [line for line in by_steps.get_lines() if line.get_linestyle() == "--"]
+    assert len(dashed) == 2  # flat's and λ=1's pilots
+    assert [list(line.get_xdata()) for line in dashed] == [[150000, 200000, 250000, 300000]] * 2
+    assert list(dashed[1].get_ydata()) == [0.2, 0.3, 0.9, 0.9]
+    solid = [line for line in by_steps.get_lines() if line.get_linestyle() == "-" and len(line.get_xdata()) > 1]
+    assert all(len(line.get_xdata()) == 3 for line in solid)
