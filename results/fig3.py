@@ -189,9 +189,9 @@ def plot_curves(out: str | None = None, equivalences: str = stats.EQUIVALENCES) 
                           label=f"{stats.label(method)} ({len(runs)} seed{'s' * (len(runs) != 1)}){marked}")
                 axis.fill_between(x, low, high, color=STYLES[method], alpha=0.15, lw=0)
             longer = [run for run in runs if len(run["success_rate"]) > length]
+            tail = slice(length - 1, None)  # from the last common epoch on, so that the lines join
+            label = f"{stats.label(method)}: {len(longer)} seed{'s' * (len(longer) != 1)} past epoch {length}"
             for k, run in enumerate(longer):
-                tail = slice(length - 1, None)  # from the last common epoch on, so that the lines join
-                label = f"{stats.label(method)}: {len(longer)} seed{'s' * (len(longer) != 1)} past epoch {length}"
                 for axis, x in [(by_steps, run["env_steps"]), (by_minutes, run["wall_seconds"] / 60)]:
                     axis.plot(x[tail], run["success_rate"][tail], color=STYLES[method], ls="--", lw=0.9,
                               label=label if k == 0 else "_nolegend_")

@@ -163,9 +163,8 @@ def test_a_pilot_longer_than_its_follow_ups_is_scored_at_their_length_and_drawn_
     for seed in (1, 2):  # the seeds after it, 3 epochs
         write_curve("hier_reg1", seed, [0.02, 0.1, 0.2])
         write_curve("flat", seed, [0.02] * 3)
-    for method in ("hier_reg0",):
-        for seed in range(3):
-            write_curve(method, seed, [0.02, 0.05, 0.1])
+    for seed in range(3):
+        write_curve("hier_reg0", seed, [0.02, 0.05, 0.1])
     reg1 = rows_of(fig3.table(), "FetchPickAndPlace")[2]
     assert "(3 epochs)" in reg1 and "| 0.107, 0.107, 0.107 |" in reg1  # epochs 1-3: not the pilot's 0.9 after
     assert "| 0.02, 0.10, 0.20, 0.30, 0.90, 0.90 |" in rows_of(fig3.pilots(), "FetchPickAndPlace")[1]
