@@ -5,6 +5,7 @@
     python results/run.py results/jobs.txt --address HOST:6379   # an existing Ray cluster (or RAY_ADDRESS=...)
     python results/run.py results/jobs.txt --commit              # also git-commit each log as it finishes
     python results/run.py results/jobs.txt --status              # what is finished, what resumes, what remains
+    python results/run.py results/jobs.txt --only 'fig3/egg*' --at-once 1   # some of the jobs, one at a time
 
 Each line of a jobs file is "<log> <mhrl.py flags>", the log's path relative to the jobs file's
 folder (results/ for the jobs files here); `#` starts a comment. Each job is a Ray task that needs
@@ -23,12 +24,21 @@ started again after an interruption, or with more --epochs in the jobs file. A j
 reported with the last lines of its output and tried once more (again resuming if it saved a
 checkpoint). Every job runs the copy of mhrl.py taken when the runner started, so mhrl.py can be
 edited while a batch runs.
+
+Jobs start in the jobs file's order, as many at a time as the cluster has CPUs, or fewer with
+--at-once (a hierarchical run keeps its two env shards busy besides its own process, so on two
+cores it runs faster alone than beside another run). --only GLOB keeps the jobs whose
+log path matches (fnmatch; repeatable). A job that another runner is running now fails at once
+rather than run twice: mhrl.py locks its checkpoint and its log. (A run logs an epoch only after
+saving its checkpoint, so a log with no checkpoint beside it, which a task removes, is never a live
+run's.)
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import fcntl
+import fnmatch
 import hashlib
 import io
 import os
@@ -245,9 +255,19 @@ def main(argv: list[str] | None = None) -> int:
                         help="start a local instance with Ray's dashboard (off: it costs a few seconds and some CPU)")
     parser.add_argument("--status", action="store_true",
                         help="list each job as finished, resumable or not started, and stop (no Ray, nothing run)")
+    parser.add_argument("--only", action="append", metavar="GLOB",
+                        help="only the jobs whose log path matches GLOB (fnmatch, e.g. 'fig3/slide/*'; repeatable)")
+    parser.add_argument("--at-once", type=int, default=None, metavar="N",
+                        help="at most N runs at a time [one per CPU of the cluster]")
     args = parser.parse_args(argv)
+    if args.at_once is not None and args.at_once < 1:
+        parser.error("--at-once must be at least 1")
 
     jobs = read_jobs(args.jobs)
+    if args.only:
+        jobs = [job for job in jobs if any(fnmatch.fnmatchcase(job.log, glob) for glob in args.only)]
+        if not jobs:
+            parser.error(f"--only {' '.join(args.only)}: no job of {args.jobs} matches")
     logs_dir = os.path.dirname(os.path.abspath(args.jobs))
     runs_dir = os.path.abspath(os.path.expanduser(
         args.runs_dir or os.path.join("~", "mhrl-runs", os.path.splitext(os.path.basename(args.jobs))[0])))
@@ -280,16 +300,19 @@ def main(argv: list[str] | None = None) -> int:
     # A background job of a non-interactive shell (`nohup run.py ... &` in a script) starts with SIGINT
     # ignored, and Python keeps it so: take it back, so that `kill -INT` stops the batch there too.
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    status.slots = max(1, int(ray.cluster_resources().get("CPU", 0)))
-    print(f"Ray: {status.slots} CPUs, so as many runs at a time", flush=True)
+    cpus = max(1, int(ray.cluster_resources().get("CPU", 0)))
+    status.slots = min(cpus, args.at_once or cpus)
+    print(f"Ray: {cpus} CPUs, so {status.slots} run{'s' * (status.slots != 1)} at a time", flush=True)
     source_ref = ray.put(source)
     attempts = {job.name: 1 for job in todo}
     by_generator, host = {}, {}
-    for job in todo:
-        by_generator[run_job.remote(source_ref, job, runs_dir)] = job
+    waiting = list(todo)  # not yet handed to Ray: at most status.slots tasks are out at once
     failures = 0
     try:
-        while by_generator:
+        while by_generator or waiting:
+            while waiting and len(by_generator) < status.slots:
+                job = waiting.pop(0)
+                by_generator[run_job.remote(source_ref, job, runs_dir)] = job
             status.show()
             ready, _ = ray.wait(list(by_generator), num_returns=1,
                                 timeout=TTY_STATUS_SECONDS if status.tty else FILE_STATUS_SECONDS)
@@ -329,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
                 if retry:
                     attempts[job.name] += 1
                     status.state[job.name] = "queued"
-                    by_generator[run_job.remote(source_ref, job, runs_dir)] = job
+                    waiting.insert(0, job)  # its next try goes before the jobs not yet started
                 else:
                     status.state[job.name] = "failed"
                     failures += 1

@@ -24,10 +24,24 @@ TINY = ("--env PointMaze_Medium_Diverse_GR-v3 --cycles 1 --episodes 2 --updates 
         "--eval-episodes 2 --hidden 16 --vector sync --seed 0")
 
 
-def run_batch(jobs_file: str, runs_dir: str) -> subprocess.CompletedProcess:
+def run_batch(jobs_file: str, runs_dir: str, *flags: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    return subprocess.run([sys.executable, RUNNER, jobs_file, "--runs-dir", runs_dir, "--address", "local"],
+    return subprocess.run([sys.executable, RUNNER, jobs_file, "--runs-dir", runs_dir, "--address", "local", *flags],
                           capture_output=True, text=True, env=env, timeout=900)  # a busy machine: minutes
+
+
+def start_runner(jobs_file: str, runs_dir: str) -> subprocess.Popen:
+    """A runner in the background, with SIGINT ignored as `nohup run.py ... &` from a script starts it."""
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    return subprocess.Popen([sys.executable, RUNNER, jobs_file, "--runs-dir", runs_dir, "--address", "local"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+
+
+def wait_for(path: str, seconds: float = 300) -> None:
+    deadline = time.time() + seconds
+    while not os.path.exists(path) and time.time() < deadline:
+        time.sleep(0.5)
 
 
 def epochs_in(log: str) -> list[int]:
@@ -49,6 +63,14 @@ def still_running(marker: str) -> list[str]:
     return found
 
 
+def nothing_left_running(marker: str, seconds: float = 30) -> bool:
+    """No process that mentions marker is left after a runner stopped (its runs die with it, soon)."""
+    deadline = time.time() + seconds
+    while still_running(marker) and time.time() < deadline:
+        time.sleep(0.5)
+    return still_running(marker) == []
+
+
 def test_runner_runs_resumes_skips_finished_jobs_and_retries_a_failed_one_once(tmp_path):
     runs = str(tmp_path / "runs")
     first = tmp_path / "first.txt"
@@ -65,10 +87,15 @@ def test_runner_runs_resumes_skips_finished_jobs_and_retries_a_failed_one_once(t
     second = tmp_path / "second.txt"
     second.write_text(f"hier/seed0.csv {TINY} --epochs 2\nflat/seed0.csv {TINY} --agent flat --epochs 1\n"
                       f"bad/seed0.csv {TINY} --epochs 1 --no-such-flag\n")
-    done = run_batch(str(second), runs)
+    done = run_batch(str(second), runs, "--at-once", "1")
     out = done.stdout
     assert done.returncode == 1, out + done.stderr  # a job failed for good
-    assert "3 jobs, 1 already finished" in out
+    assert "3 jobs, 1 already finished" in out and "so 1 run at a time" in out
+    # One at a time, in the file's order: the bad job, which fails within seconds, could start only
+    # once the resumed job had trained its epoch (with two at a time it fails first).
+    lines = out.splitlines()
+    assert lines.index("done: hier/seed0.csv (2 epochs in its log)") < min(
+        i for i, line in enumerate(lines) if line.startswith("FAILED: bad/seed0.csv")), out
     # The finished job was not run again; the other one continued from its checkpoint.
     assert [os.stat(path).st_mtime_ns for path in flat_files] == untouched
     assert epochs_in(tmp_path / "hier/seed0.csv") == [1, 2]
@@ -116,25 +143,34 @@ def test_the_eta_takes_each_jobs_pace_from_its_configuration_and_counts_untimed_
 def test_sigint_stops_a_runner_started_with_sigint_ignored_as_a_background_job_of_a_script_is(tmp_path):
     jobs_file = tmp_path / "jobs.txt"
     jobs_file.write_text(f"slow/seed0.csv {TINY} --epochs 1000\n")
-    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    runner = subprocess.Popen(  # `nohup run.py ... &` from a non-interactive shell starts with SIGINT ignored
-        [sys.executable, RUNNER, str(jobs_file), "--runs-dir", str(tmp_path / "runs"), "--address", "local"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    runner = start_runner(str(jobs_file), str(tmp_path / "runs"))
     try:
-        deadline = time.time() + 300
-        while not os.path.exists(tmp_path / "slow" / "seed0.csv") and time.time() < deadline:
-            time.sleep(0.5)  # the run has logged an epoch: it is under way
+        wait_for(tmp_path / "slow" / "seed0.csv")  # the run has logged an epoch: it is under way
         runner.send_signal(signal.SIGINT)
         out, _ = runner.communicate(timeout=120)  # Ray's wait returns to Python at least once a minute
     finally:
         if runner.poll() is None:
             runner.kill()
     assert runner.returncode == 130 and "interrupted: the running jobs stop" in out, out
-    deadline = time.time() + 30
-    while still_running(str(tmp_path)) and time.time() < deadline:
-        time.sleep(0.5)
-    assert still_running(str(tmp_path)) == []
+    assert nothing_left_running(str(tmp_path))
+
+
+def test_a_second_runner_given_a_job_that_is_running_refuses_it_and_leaves_its_files_alone(tmp_path):
+    runs = str(tmp_path / "runs")
+    jobs_file = tmp_path / "jobs.txt"
+    jobs_file.write_text(f"slow/seed0.csv {TINY} --epochs 1000\n")
+    first = start_runner(str(jobs_file), runs)
+    try:
+        wait_for(tmp_path / "slow" / "seed0.csv")  # running, and it has logged an epoch
+        second = run_batch(str(jobs_file), runs, "--retries", "0", "--only", "slow/*")
+        assert second.returncode == 1, second.stdout + second.stderr
+        assert "slow-seed0.pt' is in use by another mhrl run (pid" in second.stdout, second.stdout
+        assert os.path.exists(os.path.join(runs, "slow-seed0.csv"))  # not removed as a stale log
+        assert first.poll() is None  # and the first runner's run goes on
+    finally:
+        first.send_signal(signal.SIGINT)
+        first.communicate(timeout=120)
+    assert nothing_left_running(str(tmp_path))
 
 
 def test_status_lists_finished_resumable_and_not_started_jobs_and_runs_nothing(tmp_path, capsys):
@@ -152,5 +188,11 @@ def test_status_lists_finished_resumable_and_not_started_jobs_and_runs_nothing(t
     assert out[1].startswith("resumable    b/seed0.csv (epoch 1 of 3 epochs;")
     assert out[2] == "not started  c/seed0.csv (1 epoch)"
     assert out[3] == "1 finished, 1 resumable, 1 not started"
+    # --only keeps the jobs whose log path matches one of its globs; one that matches none is an error.
+    assert run.main([str(tmp_path / "jobs.txt"), "--runs-dir", str(runs), "--status", "--only", "[bc]/*"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "0 finished, 1 resumable, 1 not started"
+    with pytest.raises(SystemExit):
+        run.main([str(tmp_path / "jobs.txt"), "--runs-dir", str(runs), "--status", "--only", "d/*"])
+    assert "--only d/*: no job of" in capsys.readouterr().err
     assert sorted(os.listdir(runs)) == ["b-seed0.csv", "b-seed0.pt"]  # nothing was run, no snapshot written
 
