@@ -27,11 +27,10 @@ edited while a batch runs.
 
 Jobs start in the jobs file's order, as many at a time as the cluster has CPUs, or fewer with
 --at-once (a hierarchical run keeps its two env shards busy besides its own process, so on two
-cores it runs faster alone than beside another run). --only GLOB keeps the jobs whose
-log path matches (fnmatch; repeatable). A job that another runner is running now fails at once
-rather than run twice: mhrl.py locks its checkpoint and its log. (A run logs an epoch only after
-saving its checkpoint, so a log with no checkpoint beside it, which a task removes, is never a live
-run's.)
+cores it runs faster alone than beside another run). --only GLOB keeps the jobs whose log path
+matches (fnmatch; repeatable). A job that another runner is running now fails at once rather than
+run twice: mhrl.py locks its checkpoint and its log. (A run logs an epoch only after saving its
+checkpoint, so a log with no checkpoint beside it, which a task removes, is never a live run's.)
 """
 from __future__ import annotations
 
