@@ -300,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     # ignored, and Python keeps it so: take it back, so that `kill -INT` stops the batch there too.
     signal.signal(signal.SIGINT, signal.default_int_handler)
     cpus = max(1, int(ray.cluster_resources().get("CPU", 0)))
-    status.slots = min(cpus, args.at_once or cpus)
+    status.slots = min(cpus, args.at_once or cpus, len(todo))  # no more slots than jobs to run
     print(f"Ray: {cpus} CPUs, so {status.slots} run{'s' * (status.slots != 1)} at a time", flush=True)
     source_ref = ray.put(source)
     attempts = {job.name: 1 for job in todo}

@@ -164,6 +164,7 @@ def test_a_second_runner_given_a_job_that_is_running_refuses_it_and_leaves_its_f
         wait_for(tmp_path / "slow" / "seed0.csv")  # running, and it has logged an epoch
         second = run_batch(str(jobs_file), runs, "--retries", "0", "--only", "slow/*")
         assert second.returncode == 1, second.stdout + second.stderr
+        assert "so 1 run at a time" in second.stdout  # one job to run, so one slot however many CPUs
         assert "slow-seed0.pt' is in use by another mhrl run (pid" in second.stdout, second.stdout
         assert os.path.exists(os.path.join(runs, "slow-seed0.csv"))  # not removed as a stale log
         assert first.poll() is None  # and the first runner's run goes on
