@@ -1548,7 +1548,10 @@ def start_long_run(folder, vector: str) -> subprocess.Popen:
                              "--vector", vector, "--epochs", "1000", "--log", str(folder / "run.csv"),
                              "--save", str(folder / "run.pt")],
                             cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, env={**os.environ, "PYTHONFAULTHANDLER": "1"})
+                            start_new_session=True, env={**os.environ, "PYTHONFAULTHANDLER": "1"},
+                            # as from a terminal, even when pytest itself runs as a background job of a
+                            # script, which starts with SIGINT ignored and would pass that on to the run
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def communicate_or_show_where_it_waits(process: subprocess.Popen, timeout: float) -> tuple[str, str]:
