@@ -24,17 +24,20 @@ TINY = ("--env PointMaze_Medium_Diverse_GR-v3 --cycles 1 --episodes 2 --updates 
         "--eval-episodes 2 --hidden 16 --vector sync --seed 0")
 
 
+def runner_arguments(jobs_file: str, runs_dir: str, *flags: str) -> dict:
+    """The arguments of a runner on a local Ray instance of its own, whatever RAY_ADDRESS says."""
+    return {"args": [sys.executable, RUNNER, jobs_file, "--runs-dir", runs_dir, "--address", "local", *flags],
+            "env": {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}, "text": True}
+
+
 def run_batch(jobs_file: str, runs_dir: str, *flags: str) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    return subprocess.run([sys.executable, RUNNER, jobs_file, "--runs-dir", runs_dir, "--address", "local", *flags],
-                          capture_output=True, text=True, env=env, timeout=900)  # a busy machine: minutes
+    # timeout: on a busy machine a batch of tiny runs takes minutes
+    return subprocess.run(**runner_arguments(jobs_file, runs_dir, *flags), capture_output=True, timeout=900)
 
 
 def start_runner(jobs_file: str, runs_dir: str) -> subprocess.Popen:
     """A runner in the background, with SIGINT ignored as `nohup run.py ... &` from a script starts it."""
-    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    return subprocess.Popen([sys.executable, RUNNER, jobs_file, "--runs-dir", runs_dir, "--address", "local"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+    return subprocess.Popen(**runner_arguments(jobs_file, runs_dir), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
 
 
