@@ -42,8 +42,10 @@ def start_runner(jobs_file: str, runs_dir: str) -> subprocess.Popen:
 
 
 def wait_for(path: str, seconds: float = 300) -> None:
+    """Wait until path exists; fail here, naming it, if it has not appeared within `seconds`."""
     deadline = time.time() + seconds
-    while not os.path.exists(path) and time.time() < deadline:
+    while not os.path.exists(path):
+        assert time.time() < deadline, f"{path} did not appear within {seconds:.0f} s"
         time.sleep(0.5)
 
 
