@@ -43,9 +43,9 @@ def start_runner(jobs_file: str, runs_dir: str) -> subprocess.Popen:
 
 def wait_for(path: str, seconds: float = 300) -> None:
     """Wait until path exists; fail here, naming it, if it has not appeared within `seconds`."""
-    deadline = time.time() + seconds
+    deadline = time.monotonic() + seconds
     while not os.path.exists(path):
-        assert time.time() < deadline, f"{path} did not appear within {seconds:.0f} s"
+        assert time.monotonic() < deadline, f"{path} did not appear within {seconds:.0f} s"
         time.sleep(0.5)
 
 
@@ -70,8 +70,8 @@ def still_running(marker: str) -> list[str]:
 
 def nothing_left_running(marker: str, seconds: float = 30) -> bool:
     """No process that mentions marker is left after a runner stopped (its runs die with it, soon)."""
-    deadline = time.time() + seconds
-    while still_running(marker) and time.time() < deadline:
+    deadline = time.monotonic() + seconds
+    while still_running(marker) and time.monotonic() < deadline:
         time.sleep(0.5)
     return still_running(marker) == []
 
