@@ -3,6 +3,7 @@ flat agent), from the logs of results/fig3/<task>/<method>/seed<N>.csv (jobs: re
 
     python results/fig3.py               # the table, rliable's aggregate, the pilots, results/fig3.png and fig3_aggregate.png
     python results/fig3.py --follow-up   # the jobs-file lines of the seeds that follow the pilots
+    python results/fig3.py --aggregate-over fig3/fetchpush fig3/pointmaze   # the aggregate over some tasks only
 
 The table: per task and method, the final score (mean success of the last stats.LAST_EPOCHS
 evaluations) as an IQM over seeds with its 95% interval, the verdicts of "X > flat" and "X > chance"
@@ -123,10 +124,11 @@ def table(equivalences: str = stats.EQUIVALENCES) -> list[str]:
     return stats.with_note(lines)
 
 
-def aggregate_scores() -> tuple[list[str], dict[str, np.ndarray]]:
-    """(tasks, {method: final scores (runs, tasks)}) over the tasks where every method has enough seeds."""
+def aggregate_scores(over: list[str] | None = None) -> tuple[list[str], dict[str, np.ndarray]]:
+    """(tasks, {method: final scores (runs, tasks)}) over the tasks (of `over`, default all) where every
+    method has enough seeds."""
     tasks, per_task = [], {}
-    for task in TASKS:
+    for task in over or TASKS:
         logs = task_logs(task)
         if all(len(logs.get(m, [])) >= stats.SEEDS_FOR_A_VERDICT for m in METHODS):
             tasks.append(task)
@@ -137,8 +139,9 @@ def aggregate_scores() -> tuple[list[str], dict[str, np.ndarray]]:
     return tasks, {m: np.stack([per_task[t][m][:runs] for t in tasks], axis=1) for m in METHODS}
 
 
-def aggregate(equivalences: str = stats.EQUIVALENCES) -> tuple[list[str], dict[str, np.ndarray]]:
-    tasks, scores = aggregate_scores()
+def aggregate(equivalences: str = stats.EQUIVALENCES, over: list[str] | None = None
+              ) -> tuple[list[str], dict[str, np.ndarray]]:
+    tasks, scores = aggregate_scores(over)
     if len(tasks) < 2:
         return [f"The aggregate over tasks waits for two tasks with {stats.SEEDS_FOR_A_VERDICT} finished seeds of "
                 f"every method; {len(tasks)} so far."], {}
@@ -147,8 +150,10 @@ def aggregate(equivalences: str = stats.EQUIVALENCES) -> tuple[list[str], dict[s
     except stats.DifferentCode as refusal:
         return [f"The aggregate over tasks: {refusal}."], {}
     names = ", ".join(TASKS[t][1] for t in tasks)
-    lines = [f"Over {len(tasks)} tasks ({names}), {scores['flat'].shape[0]} runs per task and method "
-             f"(bootstrap: {stats.REPS} resamples, seed {stats.SEED}):", "",
+    runs = scores["flat"].shape[0]
+    lines = [f"Over {len(tasks)} tasks ({names}), {runs} runs per task and method, its first {runs} seeds "
+             f"(rliable's aggregate takes as many runs on every task; bootstrap: {stats.REPS} resamples, "
+             f"seed {stats.SEED}):", "",
              "| method | IQM across tasks [95% CI] | P(X > flat) over tasks [95% CI] |", "|---|---|---|"]
     point, interval = stats.bootstrap(scores, lambda s: np.array([metrics.aggregate_iqm(s)]))
     for method in METHODS:
@@ -320,8 +325,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--follow-up", action="store_true",
                         help="print the jobs-file lines of the seeds that follow the pilots, and stop")
-    if parser.parse_args(argv).follow_up:
+    parser.add_argument("--aggregate-over", nargs="+", metavar="TASK", choices=list(TASKS),
+                        help="print rliable's aggregate over these tasks only (folders under results/, "
+                             "e.g. fig3/fetchpush fig3/pointmaze), and stop")
+    args = parser.parse_args(argv)
+    if args.follow_up:
         print("\n".join(follow_up_jobs()))
+        return 0
+    if args.aggregate_over:
+        print("\n".join(aggregate(over=args.aggregate_over)[0]))
         return 0
     print("## Figure 3 on the five tasks\n")
     print("\n".join(table()) + "\n")

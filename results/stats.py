@@ -320,9 +320,10 @@ class Claim:
 
 # Every folder of experiment 1 but the two that the campaign on main (results/fig3.py) supersedes with
 # the same schedule and at least three seeds of every method: exp1_fetchpush_authors (by fig3/fetchpush)
-# and exp1_pointmaze_laptop (by fig3/pointmaze). FetchPickAndPlace, FetchSlide and EggRotate join when
-# the seeds after their pilots are in results/jobs_fig3.txt.
-EXP1 = ["exp1_pointmaze_small", "exp1_fetchpush_small", "fig3/fetchpush", "fig3/pointmaze"]
+# and exp1_pointmaze_laptop (by fig3/pointmaze). A comparison whose methods have fewer than three
+# finished seeds is pending.
+EXP1 = ["exp1_pointmaze_small", "exp1_fetchpush_small", "fig3/fetchpush", "fig3/pointmaze",
+        "fig3/pickandplace", "fig3/slide", "fig3/eggrotate"]
 CLAIMS = [
     Claim("With a resource-constrained worker, the flat baseline consistently underperforms both "
           "hierarchical variants (Sec. 5.3.1, Fig. 3)",
@@ -395,7 +396,9 @@ def claims_table(equivalences: str = EQUIVALENCES) -> list[str]:
             row = f"| {claim.text if i == 0 else '〃'} | {budget(c.experiment)}: {names[0]} {c.relation} {names[1]} ({c.score}) |"
             seeds = {m: len(logs.get(m, [])) for m in {c.x, c.y} - {"chance"}}
             if min(seeds.values()) < SEEDS_FOR_A_VERDICT:  # a study still running: no interval yet
-                have = [names[k] if m == "chance" else f"{label(m)}: {seeds[m]} seed{'s' * (seeds[m] != 1)} finished (a verdict needs {SEEDS_FOR_A_VERDICT})"
+                have = [names[k] if m == "chance" else
+                        f"{label(m)}: {seeds[m]} seed{'s' * (seeds[m] != 1)} finished"
+                        + (f" (a verdict needs {SEEDS_FOR_A_VERDICT})" if seeds[m] < SEEDS_FOR_A_VERDICT else "")
                         for k, m in enumerate((c.x, c.y))]
                 lines.append(f"{row} {have[0]} | {have[1]} | — | **pending** |")
                 continue

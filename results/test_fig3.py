@@ -93,6 +93,20 @@ def test_the_aggregate_waits_for_two_tasks_then_gives_the_iqm_across_tasks_and_p
     assert not scores and "refused: runs of different code" in lines[0]
 
 
+def test_a_task_with_more_seeds_than_another_enters_the_aggregate_with_its_first_seeds_and_the_text_says_so(logs):
+    write, write_task = logs
+    write_task("fig3/fetchpush")
+    write_task("fig3/pointmaze")
+    for seed in (3, 4):
+        for method in SUCCESS:
+            write("fig3/fetchpush", method, seed, 0.99)
+    lines, scores = fig3.aggregate()
+    assert scores["flat"].shape == (3, 2) and "3 runs per task and method, its first 3 seeds" in lines[0]
+    assert sorted(scores["flat"][:, 0]) == pytest.approx(sorted(SUCCESS["flat"]))  # seeds 3-4 (0.99) are not in it
+    lines, scores = fig3.aggregate(over=["fig3/fetchpush"])  # one task: the aggregate waits for a second
+    assert not scores and "1 so far" in lines[0]
+
+
 def test_the_figure_leaves_out_a_method_whose_seeds_ran_different_code_and_says_so(logs, capsys):
     write, write_task = logs
     write_task("fig3/fetchpush")

@@ -119,6 +119,7 @@ def test_a_log_whose_job_has_not_finished_is_not_scored_and_its_comparisons_are_
     assert stats.common_length(stats.experiment_logs(folder)["flat"]) == 3
     table = stats.claims_table(equivalences(tmp_path))
     assert table[2].endswith("| — | **pending** |") and "1 seed finished (a verdict needs 3)" in table[2]
+    assert "Flat: 3 seeds finished |" in table[2]  # the side that has its seeds is not told it needs more
     assert table[3].endswith("| **holds** |")  # 0.1 against chance 0.055, three seeds
     study("hier", 1, 0.9, A)
     study("hier", 2, 0.7, A)
