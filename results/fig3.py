@@ -125,10 +125,10 @@ def table(equivalences: str = stats.EQUIVALENCES) -> list[str]:
 
 
 def aggregate_scores(over: list[str] | None = None) -> tuple[list[str], dict[str, np.ndarray]]:
-    """(tasks, {method: final scores (runs, tasks)}) over the tasks (of `over`, default all) where every
-    method has enough seeds."""
+    """(tasks, {method: final scores (runs, tasks)}) over the tasks (of `over`, default all; each once, in
+    TASKS order) where every method has enough seeds."""
     tasks, per_task = [], {}
-    for task in over or TASKS:
+    for task in [t for t in TASKS if over is None or t in over]:
         logs = task_logs(task)
         if all(len(logs.get(m, [])) >= stats.SEEDS_FOR_A_VERDICT for m in METHODS):
             tasks.append(task)

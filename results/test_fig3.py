@@ -103,6 +103,8 @@ def test_a_task_with_more_seeds_than_another_enters_the_aggregate_with_its_first
     lines, scores = fig3.aggregate()
     assert scores["flat"].shape == (3, 2) and "3 runs per task and method, its first 3 seeds" in lines[0]
     assert sorted(scores["flat"][:, 0]) == pytest.approx(sorted(SUCCESS["flat"]))  # seeds 3-4 (0.99) are not in it
+    lines, scores = fig3.aggregate(over=["fig3/pointmaze", "fig3/fetchpush", "fig3/pointmaze"])
+    assert scores["flat"].shape == (3, 2) and "(FetchPush, PointMaze" in lines[0]  # each task once, in TASKS order
     lines, scores = fig3.aggregate(over=["fig3/fetchpush"])  # one task: the aggregate waits for a second
     assert not scores and "1 so far" in lines[0]
 
