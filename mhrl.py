@@ -15,24 +15,23 @@ The file has two parts. The method comes first, in the paper's order: settings, 
 facts, the networks (MRN critic, worker, planner, decoder), the replay buffer with its normalisers,
 HER and triplets, the losses (Eqs. 2, 3, 4), the planner's objective (Eqs. 5-9), the agent with
 acting (Algorithms 2-3) and its update, and training (Algorithm 1). Below a labelled line comes
-what runs it: vector envs, precision, progress, checkpoints and logs, run files, processes and
-signals, presets, the command line and the benchmark. tutorial.md derives every equation beside
-the lines below that implement it.
+what runs it: vector envs, precision, progress, checkpoints and logs, run files, presets, the
+command line and the worker's export. tutorial.md derives every equation beside the lines below
+that implement it; it also lists the authors' settings that the defaults come from.
 """
 from __future__ import annotations
 
 import contextlib
 import copy
 import csv
-import ctypes
 import dataclasses
-import fcntl
 import functools
 import hashlib
 import io
 import logging
 import math
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import subprocess
@@ -49,8 +48,8 @@ import torch.nn.functional as F
 
 
 # ==================================================================================================
-# Settings: the authors' defaults (reference-implementation.md). The command line is built from
-# this dataclass, one flag per field, its help the field's description.
+# Settings: the authors' defaults (tutorial.md, "The authors' settings"). The command line is built
+# from this dataclass, one flag per field, its help the field's description.
 # ==================================================================================================
 def setting(default, help: str, choices=None, nargs=None):
     return field(default=default, metadata={"help": help, "choices": choices, "nargs": nargs})
@@ -70,9 +69,8 @@ class Settings:
     reg: Optional[float] = setting(None, "lambda of Eq. (2), the trajectory regulariser weight (default 1 for hier, 0 for flat)")
     seed: int = setting(0, "seed of every random number the run draws")
     # Schedule
-    preset: str = setting("paper", "paper: the authors' schedule, the defaults of the flags below; laptop: the schedule "
-                          "results/tune_laptop.py chose for two CPU cores (PointMaze only); flags given override it",
-                          ["paper", "laptop"])
+    preset: str = setting("paper", "paper: the authors' schedule, the defaults of the flags below; laptop: a shorter "
+                          "schedule for two CPU cores (PointMaze only); flags given override it", ["paper", "laptop"])
     epochs: int = setting(100, "training epochs (an evaluation and a checkpoint after each)")
     cycles: int = setting(50, "cycles per epoch: collect, then update")
     episodes: int = setting(20, "episodes collected per cycle, side by side in a vector env")
@@ -112,11 +110,9 @@ class Settings:
                              "invocation (the log's wall_seconds), checkpoint and log written (0: no limit; "
                              "--resume trains on)")
     precision: str = setting("auto", "bf16: hidden layers' matrix products in bf16, heads, losses, optimiser in fp32; "
-                             "auto: bf16 where the CPU has AMX-BF16 (results/precision_ab: it learns as fp32 does), else fp32",
-                             ["auto", "fp32", "bf16"])
-    vector: str = setting("auto", "vector env: sync (in this process), shards (a process per core), async "
-                          "(Gymnasium's, a process per env); auto: shards when an env step costs > 0.3 ms",
-                          ["auto", "sync", "shards", "async"])
+                             "auto: bf16 where the CPU has AMX-BF16, else fp32", ["auto", "fp32", "bf16"])
+    vector: str = setting("sync", "sync: every env in this process; async: Gymnasium's AsyncVectorEnv, a process per env",
+                          ["sync", "async"])
     log: str = setting("", "CSV file that gets one row per epoch (a fresh run refuses one that holds rows; "
                        "a resume continues its run's own log)")
     save: str = setting("", "checkpoint rewritten atomically after every epoch (a fresh run refuses an existing "
@@ -125,8 +121,6 @@ class Settings:
                               "checkpoint (never one that a running run holds)")
     eval: str = setting("", "evaluate this checkpoint, print its success rate and exit")
     resume: str = setting("", "continue the run saved in this checkpoint")
-    benchmark: str = setting("", "comma-separated env ids: time one epoch of each at these settings and print "
-                             "the collect/update/eval split, steps/s, updates/s, GFLOP per update and GFLOPS")
     export_worker: tuple = setting((), "CKPT OUT: write the worker of checkpoint CKPT alone to the ONNX file OUT, "
                                    "normalisers folded in (raw observation and goal in, raw action out), and time "
                                    "it; needs onnx, onnxscript and onnxruntime (results/requirements.txt)", nargs=2)
@@ -777,8 +771,8 @@ class Agent:
 # ==================================================================================================
 def subgoal_planned_at(t: int, replan_every: int, plan_delay: int) -> int:
     """The step whose state the worker's subgoal at step t was planned from: plans are made at steps
-    0, K, 2K, ... and each reaches the worker plan_delay steps later; until the first has arrived the
-    worker waits for it (a device at rest at the start of an episode)."""
+    0, K, 2K, ... and each reaches the worker plan_delay steps later. Steps before the first plan has
+    arrived (t < plan_delay) act on step 0's plan, delayed by t < plan_delay only: optimistic."""
     return replan_every * (max(t - plan_delay, 0) // replan_every)
 
 
@@ -838,6 +832,11 @@ def acting_flat(agent: Agent):
         agent.hierarchical = hierarchical
 
 
+# The settings each log row records besides the counters (lam: the lambda in effect).
+LOGGED_SETTINGS = ["env", "agent", "worker", "critic", "hops", "lam", "seed", "cycles", "episodes", "batch_size",
+                   "eval_episodes", "precision", "preset", "flat_acting_every", "replan_every", "plan_delay"]
+
+
 class Trainer:
     """Algorithm 1 and what a run of it holds: the agent, the replay buffer, the random-number
     generator, the counters and the log rows, all saved in every checkpoint."""
@@ -862,30 +861,28 @@ class Trainer:
         self.provenance = code_provenance()  # which code made this run's rows and checkpoints
         self.envs = self.eval_envs = None
 
-    def train(self, log_path: str = "", save_path: str = "") -> list[dict]:
-        """Algorithm 1 from the current epoch to s.epochs (or to --minutes): per epoch, cycles of
-        collecting then updating, then an evaluation, a log row and a checkpoint. Returns the rows."""
+    def train(self, after_cycle: Callable[[int, dict], None] = lambda cycle, loss_sums: None,
+              after_epoch: Callable[[dict], bool] = lambda row: False) -> list[dict]:
+        """Algorithm 1 from the current epoch to s.epochs: per epoch, cycles of collecting then
+        updating, then an evaluation and the epoch's log row. The runner's hooks: after_cycle(cycle,
+        loss_sums) after each cycle, after_epoch(row) after each epoch, which stops the run by
+        returning True. Returns the log rows."""
         self.open_envs()
-        progress = Progress(self)  # the status line within an epoch, and the --minutes clock
         while self.epoch < self.s.epochs:  # line 4
-            seconds, loss_sums = Stopwatch(), {}
-            for cycle in range(self.s.cycles):
-                with seconds("collect"):
+            started, seconds, loss_sums = time.perf_counter(), {}, {}
+            for cycle in range(1, self.s.cycles + 1):
+                with timed(seconds, "collect"):
                     self.collect_cycle()  # line 5
-                with seconds("update"):
-                    losses = self.update_cycle(loss_sums)  # lines 6-19
-                progress.cycle_done(cycle + 1, losses)
-                raise_if_diverged(loss_sums, self.epoch + 1, cycle + 1)
-            with seconds("eval"), torch_threads(1):
+                with timed(seconds, "update"):
+                    self.update_cycle(loss_sums)  # lines 6-19
+                after_cycle(cycle, loss_sums)
+            with timed(seconds, "eval"), torch_threads(1):
                 evaluation = self.evaluate_epoch()
-            seconds.stop()
-            self.epoch, self.wall_seconds = self.epoch + 1, self.wall_seconds + seconds.total()
+            seconds["epoch"] = time.perf_counter() - started
+            self.epoch, self.wall_seconds = self.epoch + 1, self.wall_seconds + seconds["epoch"]
             self.log_rows.append(self.log_row(loss_sums, evaluation, seconds))
-            progress.epoch_done(self.log_rows[-1])
-            write_epoch_files(self, log_path, save_path)  # the checkpoint, then the log
-            if progress.out_of_time():
+            if after_epoch(self.log_rows[-1]):
                 break
-        progress.close()
         return self.log_rows
 
     def collect_cycle(self) -> None:
@@ -915,19 +912,19 @@ class Trainer:
         self.agent.update_targets()
         return losses
 
-    def log_row(self, loss_sums: dict, evaluation: dict, seconds: "Stopwatch") -> dict:
-        """The epoch's row of the log: counters, success, mean losses, timings, diagnostics."""
+    def log_row(self, loss_sums: dict, evaluation: dict, seconds: dict) -> dict:
+        """The epoch's row of the log: counters, success, mean losses, timings, diagnostics, and the
+        settings and code that make the run, so that a log read alone says which run it is."""
         s, n_updates = self.s, max(1, self.s.cycles * self.s.updates)
         return {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
                 "success_rate": evaluation["success_rate"],
                 **{k: float(loss_sums.get(k, float("nan"))) / n_updates
                    for k in ["critic_loss", "td_loss", "reg_loss", "worker_loss", "action_penalty",
                              "planner_loss", "decoder_loss"]},
-                **{f"{part}_seconds": seconds.parts.get(part, 0.0) for part in ["collect", "update", "eval"]},
-                "epoch_seconds": seconds.total(), "wall_seconds": self.wall_seconds,
+                **{f"{part}_seconds": seconds.get(part, 0.0) for part in ["collect", "update", "eval", "epoch"]},
+                "wall_seconds": self.wall_seconds,
                 **{k: v for k, v in evaluation.items() if k != "success_rate"},
-                "precision": s.precision, "preset": s.preset, "flat_acting_every": s.flat_acting_every,
-                "replan_every": s.replan_every, "plan_delay": s.plan_delay,
+                **{k: getattr(s, k) for k in LOGGED_SETTINGS}, "updates_per_cycle": s.updates,
                 **self.provenance}
 
     def evaluate_epoch(self) -> dict:
@@ -952,14 +949,10 @@ class Trainer:
         return result
 
     def open_envs(self) -> None:
-        self.envs = self.envs or make_vector_env(self.info, self.s.episodes, self.s.vector)
-        self.eval_envs = self.eval_envs or make_eval_envs(self.info, self.s, self.envs)
+        self.envs, self.eval_envs = (self.envs, self.eval_envs) if self.envs else make_envs(self.info, self.s)
 
     def close(self) -> None:
-        # The evaluation envs may be the collection envs themselves: close each object once. The
-        # probe env (self.env) too; its compute_reward, used by reward_fn, needs no open env.
-        for envs in {id(e): e for e in (self.envs, self.eval_envs, self.env) if e is not None}.values():
-            close_quietly(envs)
+        close_envs(self.envs, self.eval_envs, self.env)  # the probe env too; reward_fn needs no open env
 
     # --- Resumable state ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -988,160 +981,12 @@ class Trainer:
 
 
 # ==================================================================================================
-# Cores, threads and vector envs: side by side in this process, or one process per core (shards).
+# Threads, clocks and vector envs.
 # ==================================================================================================
-def available_cores() -> int:
-    return max(1, len(os.sched_getaffinity(0)))
-
-
 def update_threads(s: Settings) -> int:
-    return s.threads if s.threads > 0 else available_cores()
-
-
-def resolve_vector_mode(info: EnvInfo, num_envs: int, mode: str) -> str:
-    """What --vector auto means for this env: processes only when a step outweighs a pipe round trip."""
-    if mode != "auto":
-        return mode
-    return "shards" if info.step_seconds > 3e-4 and num_envs > 1 and available_cores() > 1 else "sync"
-
-
-def make_vector_env(info: EnvInfo, num_envs: int, mode: str):
-    """num_envs copies side by side. Autoreset is off: every task has a fixed horizon, and we reset
-    (with seeds we draw) at the start of each batch of episodes. A MuJoCo arm or hand step costs
-    ~1 ms, worth spreading over the cores; a PointMaze step costs 0.1 ms, less than a pipe round trip."""
-    gym = import_gymnasium()
-    mode = resolve_vector_mode(info, num_envs, mode)
-    if mode == "shards":
-        return ShardedVectorEnv(info.env_id, num_envs, min(num_envs, available_cores()))
-    main_process = os.getpid()
-
-    def make_env():
-        if os.getpid() != main_process:  # in an AsyncVectorEnv worker (not the probe env it makes here)
-            quiet_child_process()
-        return gym.make(info.env_id)
-
-    if mode == "sync":
-        return gym.vector.SyncVectorEnv([make_env] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    with signals_deferred():
-        return gym.vector.AsyncVectorEnv([make_env] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED,
-                                         max_concurrency=available_cores())
-
-
-def make_eval_envs(info: EnvInfo, s: Settings, collection_envs):
-    """Cheap envs (PointMaze) evaluate all episodes side by side in this process, which amortises
-    acting over up to 100 envs; costly ones reuse the collection envs and their processes."""
-    if resolve_vector_mode(info, s.episodes, s.vector) == "sync" and s.eval_episodes > s.episodes:
-        return make_vector_env(info, min(s.eval_episodes, 100), "sync")
-    return collection_envs
-
-
-def _run_shard(pipe, main_ends: list, env_id: str, num_envs: int) -> None:
-    """A worker process of ShardedVectorEnv: a SyncVectorEnv of its share of the envs. It closes the
-    main process's ends of the pipes it inherited, so that its own pipe ends (EOFError) as soon as
-    the main process has gone, and it leaves quietly then."""
-    quiet_child_process()
-    for connection in main_ends:
-        connection.close()
-    gym = import_gymnasium()
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(num_envs)],
-                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    try:
-        while True:
-            command, data = pipe.recv()
-            if command == "close":
-                return
-            try:
-                reply = envs.reset(seed=data) if command == "reset" else envs.step(data)
-            except Exception as error:  # noqa: BLE001 - raised again in the main process
-                reply = error
-            pipe.send(reply)
-    except (EOFError, OSError):  # the main process has gone: nobody to answer
-        return
-    finally:
-        envs.close()
-
-
-class ShardedVectorEnv:
-    """The Gymnasium vector-env interface (reset, step, num_envs, close) over one process per core,
-    each stepping a SyncVectorEnv of num_envs / shards envs. Gymnasium's AsyncVectorEnv runs a
-    process per env; for 20 FetchPush envs with random actions on 2 cores we measured 662 steps/s
-    with it, 813 in one process and 1308 over two shards."""
-
-    def __init__(self, env_id: str, num_envs: int, shards: int):
-        context = multiprocessing.get_context("fork")
-        self.num_envs = num_envs
-        self.sizes = [len(part) for part in np.array_split(np.arange(num_envs), shards)]
-        self.pipes, self.processes = [], []
-        with signals_deferred():  # no Ctrl-C reaches a shard before it has set itself to ignore it
-            for size in self.sizes:
-                here, there = context.Pipe()
-                process = context.Process(target=_run_shard, args=(there, [here, *self.pipes], env_id, size),
-                                          daemon=True)
-                process.start()
-                there.close()
-                self.pipes.append(here)
-                self.processes.append(process)
-
-    def _gather(self, replies: list) -> list:
-        """Concatenate the shards' replies field by field (dicts key by key)."""
-        def join(parts):
-            if isinstance(parts[0], dict):
-                return {key: join([p[key] for p in parts]) for key in parts[0] if all(key in p for p in parts)}
-            return np.concatenate(parts)
-        return [join([reply[i] for reply in replies]) for i in range(len(replies[0]))]
-
-    def _call(self, command: str, per_shard: list) -> list:
-        for index, (pipe, data) in enumerate(zip(self.pipes, per_shard)):
-            try:
-                pipe.send((command, data))
-            except OSError:
-                self._shard_died(index)
-        replies = []
-        for index, pipe in enumerate(self.pipes):
-            try:
-                replies.append(pipe.recv())
-            except (EOFError, OSError):
-                self._shard_died(index)
-        for reply in replies:
-            if isinstance(reply, Exception):
-                raise reply
-        return self._gather(replies)
-
-    def _split(self, values) -> list:
-        starts = np.cumsum([0] + self.sizes)
-        return [values[a:b] for a, b in zip(starts[:-1], starts[1:])]
-
-    def reset(self, seed: list[int]):
-        return tuple(self._call("reset", self._split(list(seed))))
-
-    def step(self, actions: np.ndarray):
-        return tuple(self._call("step", self._split(actions)))
-
-    def _shard_died(self, index: int):
-        process = self.processes[index]
-        process.join(timeout=1)
-        code = process.exitcode
-        if code is None:
-            how = "closed its pipe"
-        elif code < 0:
-            how = f"was killed by {signal.Signals(-code).name if -code in signal.valid_signals() else -code}"
-        else:
-            how = f"exited with code {code}"
-        raise RunFailed(f"env process {process.pid} (shard {index + 1} of {len(self.processes)} of the vector env) "
-                        f"{how}")
-
-    def close(self) -> None:
-        """Stop the shards: each gets 'close', then (after an interrupt, with a reply still unread) finds
-        its pipe closed; one that is still there after 5 s is killed."""
-        for pipe in self.pipes:
-            with contextlib.suppress(OSError):
-                pipe.send(("close", None))
-            pipe.close()
-        for process in self.processes:
-            process.join(timeout=5)
-            if process.is_alive():
-                process.kill()
-                process.join()
+    """--threads, or (0) every core this process may use."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return s.threads if s.threads > 0 else cores
 
 
 @contextlib.contextmanager
@@ -1154,43 +999,79 @@ def torch_threads(n: int):
         torch.set_num_threads(previous)
 
 
+@contextlib.contextmanager
+def timed(seconds: dict, part: str):
+    """Add the seconds spent inside the block to seconds[part]."""
+    tick = time.perf_counter()
+    try:
+        yield
+    finally:
+        seconds[part] = seconds.get(part, 0.0) + time.perf_counter() - tick
+
+
+def make_env(env_id: str):
+    """One env. In an AsyncVectorEnv worker, Ctrl-C is left to the main process, which ends the workers."""
+    if multiprocessing.parent_process() is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return import_gymnasium().make(env_id)
+
+
+def make_envs(info: EnvInfo, s: Settings):
+    """The collection and the evaluation vector envs. Autoreset is off: run_episodes resets, with seeds
+    it draws, at the start of each batch of episodes. sync evaluates up to 100 episodes side by side,
+    which amortises acting; async evaluates on the collection envs. Async workers are spawned on every
+    OS: a forked one would inherit its siblings' pipes and outlive a killed main process."""
+    gym, make = import_gymnasium(), functools.partial(make_env, info.env_id)
+    off = gym.vector.AutoresetMode.DISABLED
+    if s.vector == "async":
+        envs = gym.vector.AsyncVectorEnv([make] * s.episodes, autoreset_mode=off, context="spawn",
+                                         max_concurrency=update_threads(dataclasses.replace(s, threads=0)))
+        return envs, envs
+    envs = gym.vector.SyncVectorEnv([make] * s.episodes, autoreset_mode=off)
+    if s.eval_episodes <= s.episodes:
+        return envs, envs
+    return envs, gym.vector.SyncVectorEnv([make] * min(s.eval_episodes, 100), autoreset_mode=off)
+
+
+def close_envs(*envs) -> None:
+    """Close each env once, whatever state an interrupt left it in. An AsyncVectorEnv stopped inside a
+    step may hang in a graceful close, so its workers, which hold nothing worth saving, are terminated."""
+    for env in {id(e): e for e in envs if e is not None}.values():
+        with warnings.catch_warnings(), contextlib.suppress(Exception):
+            warnings.simplefilter("ignore")
+            env.close(terminate=True) if hasattr(env, "processes") else env.close()
+
+
 # ==================================================================================================
 # Precision: bf16 matrix products where the CPU has a bf16 matrix engine (Intel AMX), fp32 elsewhere.
-# Only the products are rounded. Q spans [-1/(1-gamma), 0] = [-50, 0] and bf16 keeps 8 significant
-# bits (values near -30 are 0.125 apart, the size of the TD errors the critic learns from), so the
-# heads' outputs, distances, Q, targets, losses, normalisers, Polyak averaging and Adam stay fp32.
+# Only the hidden layers' products are rounded. Q spans [-1/(1-gamma), 0] = [-50, 0] and bf16 keeps 8
+# significant bits (values near -30 are 0.125 apart, the size of the TD errors the critic learns
+# from), so heads, distances, Q, targets, losses, normalisers, Polyak averaging and Adam stay fp32.
 # ==================================================================================================
 class BF16Linear(nn.Linear):
-    """A hidden layer (a LayerNorm follows) whose product runs in bf16. The fp32 weights, their
-    gradients and the optimiser state are untouched: only the copies fed to the product are
-    rounded, and LayerNorm renormalises the rounded output at once."""
+    """A hidden layer (a LayerNorm follows, renormalising the rounded output): its product in bf16.
+    The fp32 weights, their gradients and the optimiser state are untouched."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        bf16 = torch.bfloat16
-        return F.linear(x.to(bf16), self.weight.to(bf16), self.bias.to(bf16))
+        return F.linear(x.to(torch.bfloat16), self.weight.to(torch.bfloat16), self.bias.to(torch.bfloat16))
 
 
 class FP32Linear(nn.Linear):
-    """An output layer (the MRN heads phi and h, concat's f, the decoder, the worker's action):
-    an fp32 product, whatever the input's dtype, so that everything computed from it is fp32."""
+    """An output layer (MRN heads, concat's f, decoder, the worker's action): an fp32 product."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.linear(x.float(), self.weight, self.bias)
 
 
 def use_matmul_precision(agent: Agent, precision: str) -> None:
-    """Under bf16, every Linear that a LayerNorm follows becomes a BF16Linear and every other one
-    an FP32Linear. The classes change in place, so parameters, optimisers and checkpoints are the
-    same objects and keys as in fp32; under fp32 nothing is touched."""
-    if precision == "fp32":
-        return
-    for name in agent.NETWORKS:
-        for block in getattr(agent, name).modules():
-            if isinstance(block, nn.Sequential):
-                for i, layer in enumerate(block):
-                    if type(layer) is nn.Linear:
-                        hidden = i + 1 < len(block) and isinstance(block[i + 1], nn.LayerNorm)
-                        layer.__class__ = BF16Linear if hidden else FP32Linear
+    """Under bf16, every Linear that a LayerNorm follows becomes a BF16Linear, every other one an
+    FP32Linear. Classes change in place: parameters, optimisers and checkpoints are as in fp32."""
+    for block in (m for name in agent.NETWORKS for m in getattr(agent, name).modules() if precision == "bf16"):
+        if isinstance(block, nn.Sequential):
+            for i, layer in enumerate(block):
+                if type(layer) is nn.Linear:
+                    hidden = i + 1 < len(block) and isinstance(block[i + 1], nn.LayerNorm)
+                    layer.__class__ = BF16Linear if hidden else FP32Linear
 
 
 def cpu_flags(cpuinfo: str = "/proc/cpuinfo") -> set[str]:
@@ -1203,122 +1084,76 @@ def cpu_flags(cpuinfo: str = "/proc/cpuinfo") -> set[str]:
 
 
 def cpu_has_amx_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
-    """The CPU flag of Intel's bf16 matrix engine (Sapphire Rapids and later)."""
-    return "amx_bf16" in cpu_flags(cpuinfo)
+    return "amx_bf16" in cpu_flags(cpuinfo)  # Intel's bf16 matrix engine (Sapphire Rapids and later)
 
 
 def cpu_has_bf16_products(cpuinfo: str = "/proc/cpuinfo") -> bool:
-    """bf16 products in hardware: AMX-BF16, or AVX512-BF16's dot products (AMD Zen 4 and later,
-    Intel Cooper Lake and later). Without either, bf16 products are emulated and run ~50x slower
-    than fp32 (AVX2-only CPUs). On an AMD EPYC with AVX512-BF16 a bf16 GEMM ran ~3x as fast as an fp32 one."""
+    """AMX-BF16, or AVX512-BF16's dot products (AMD Zen 4 and later, Intel Cooper Lake and later).
+    Without either, bf16 products are emulated, ~50x slower than fp32."""
     return bool({"amx_bf16", "avx512_bf16"} & cpu_flags(cpuinfo))
 
 
-# Whether `auto` may pick bf16 on an AMX CPU: yes, because the A/B of results/precision_ab.py (3 seeds per
-# precision on FetchPush and on PointMaze) did not show bf16 learning worse on any task or score
-# (results/README.md, "Precision", has the table and the rule).
-AUTO_PICKS_BF16 = True
-
-
 def resolve_precision(precision: str) -> str:
-    """auto: bf16 where the CPU has AMX-BF16 and AUTO_PICKS_BF16 (the evidence is in), else fp32."""
+    """auto: bf16 where the CPU has AMX-BF16, else fp32. On AMX, bf16 learned as fp32 did in an A/B
+    of 3 seeds per precision on FetchPush and PointMaze (results/README.md, "Precision")."""
     if precision != "auto":
         return precision
-    return "bf16" if AUTO_PICKS_BF16 and cpu_has_amx_bf16() else "fp32"
+    return "bf16" if cpu_has_amx_bf16() else "fp32"
 
 
 # ==================================================================================================
-# Progress within an epoch, the epoch's clocks, and the --minutes limit.
+# Progress, and the loop that writes a run's files after each epoch.
 # ==================================================================================================
-class Stopwatch:
-    """The seconds of one epoch, whole (total, from creation to stop) and by part: `with
-    seconds("collect"): ...` adds the time inside the block to seconds.parts["collect"]."""
-
-    def __init__(self):
-        self.started, self.stopped, self.parts = time.perf_counter(), None, {}
-
-    @contextlib.contextmanager
-    def __call__(self, part: str):
-        tick = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.parts[part] = self.parts.get(part, 0.0) + time.perf_counter() - tick
-
-    def stop(self) -> None:
-        self.stopped = time.perf_counter()
-
-    def total(self) -> float:
-        return (self.stopped or time.perf_counter()) - self.started
-
-
-def raise_if_diverged(loss_sums: dict, epoch: int, cycle: int) -> None:
-    bad = [k for k, v in loss_sums.items() if not torch.isfinite(torch.as_tensor(v))]
-    if bad:
-        raise TrainingDiverged(f"{bad[0]} became {float(loss_sums[bad[0]])} in epoch {epoch}, cycle {cycle}")
-
-
 def format_duration(seconds: float) -> str:
-    seconds = int(max(0.0, seconds))
-    hours, minutes = divmod(seconds // 60, 60)
-    return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{seconds % 60:02d}s"
+    minutes, seconds = divmod(int(max(0.0, seconds)), 60)
+    return f"{minutes // 60}h{minutes % 60:02d}m" if minutes >= 60 else f"{minutes}m{seconds:02d}s"
 
 
 class Progress:
-    """Where the run is inside an epoch. On a terminal, a tqdm bar on stderr refreshed after every
-    cycle; otherwise (nohup, CI, a pipe) a plain line on stdout at most once a minute. Also owns the
-    --minutes clock: the training time of this process, as the log's wall_seconds counts it (each
-    epoch from its start to the end of its evaluation; checkpoint and log writes not counted), so that
-    a run stopped by --minutes M always logs at least M more minutes of wall_seconds."""
+    """On a terminal, a tqdm bar of the epoch's cycles on stderr; otherwise (a pipe, nohup, CI, or no
+    tqdm) a plain line on stdout at most once a minute. Also the --minutes clock: this process's
+    training time as wall_seconds counts it, so that a run stopped by --minutes M logs M more minutes."""
 
     PLAIN_EVERY_SECONDS = 60.0
 
-    def __init__(self, trainer: "Trainer"):
-        self.trainer, self.s = trainer, trainer.s
-        self.epoch_started = time.perf_counter()
-        self.updates_at_epoch_start = trainer.updates
-        self.wall_seconds_at_start = trainer.wall_seconds
-        self.epoch_seconds: list[float] = []
-        self.last_plain_line = -math.inf
-        s = self.s
+    def __init__(self, trainer: Trainer):
+        self.trainer, s = trainer, trainer.s
+        self.epoch_started, self.updates_at_start = time.perf_counter(), trainer.updates
+        self.wall_seconds_at_start, self.epoch_seconds, self.last_line = trainer.wall_seconds, None, -math.inf
         print(f"mhrl: {s.env} | {s.agent} agent, {s.worker} worker, {s.critic} critic, hops {s.hops}, "
-              f"lambda {s.lam:g} | {s.precision} products | torch threads {update_threads(s)} | {s.preset} preset, epoch {trainer.epoch + 1}"
-              f"/{s.epochs}: {s.cycles} cycles x ({s.episodes} episodes, {s.updates} updates of {s.batch_size})"
-              + (f" | stop after {s.minutes:g} min" if s.minutes else ""), flush=True)
+              f"lambda {s.lam:g} | {s.precision} products | torch threads {update_threads(s)} | {s.preset} preset, "
+              f"epoch {trainer.epoch + 1}/{s.epochs}: {s.cycles} cycles x ({s.episodes} episodes, {s.updates} "
+              f"updates of {s.batch_size})" + (f" | stop after {s.minutes:g} min" if s.minutes else ""), flush=True)
         self.bar = None
         if sys.stderr.isatty():
-            try:
+            with contextlib.suppress(ImportError):
                 from tqdm import tqdm
-                self.bar = tqdm(total=s.cycles, file=sys.stderr, leave=False, dynamic_ncols=True)
-            except ImportError:  # tqdm is optional: fall back to plain lines
-                pass
+                self.bar = tqdm(total=s.cycles, file=sys.stderr, leave=False, dynamic_ncols=True, mininterval=0)
 
-    def cycle_done(self, cycle: int, losses: dict) -> None:
-        now, s, trainer = time.perf_counter(), self.s, self.trainer
-        in_epoch = now - self.epoch_started
-        epoch_eta = in_epoch / cycle * (s.cycles - cycle)
-        epoch_estimate = self.epoch_seconds[-1] if self.epoch_seconds else in_epoch / cycle * s.cycles
-        run_eta = epoch_eta + (s.epochs - trainer.epoch - 1) * epoch_estimate
+    def cycle_done(self, cycle: int, loss_sums: dict) -> None:
+        trainer, s, now = self.trainer, self.trainer.s, time.perf_counter()
+        in_epoch, updates = now - self.epoch_started, trainer.updates - self.updates_at_start
+        epoch_eta, per_epoch = in_epoch / cycle * (s.cycles - cycle), self.epoch_seconds or in_epoch / cycle * s.cycles
+        epochs_after = s.epochs - trainer.epoch - 1
         if s.minutes:  # the run ends at the first epoch end after the limit
-            left = 60 * s.minutes - self.trained_seconds() - in_epoch
-            run_eta = min(run_eta, epoch_eta + max(0.0, math.ceil((left - epoch_eta) / epoch_estimate)) * epoch_estimate)
-        rate = (trainer.updates - self.updates_at_epoch_start) / max(in_epoch, 1e-9)
-        shown = " ".join(f"{k.replace('_loss', '')} {float(losses[k]):.3g}"
-                         for k in ["critic_loss", "worker_loss", "planner_loss"] if k in losses)
-        status = (f"env steps {trainer.env_steps} | {rate:.1f} updates/s | {shown} | "
-                  f"epoch ETA {format_duration(epoch_eta)} | run ETA {format_duration(run_eta)}")
+            left = 60 * s.minutes - self.trained_seconds() - in_epoch - epoch_eta
+            epochs_after = min(epochs_after, max(0, math.ceil(left / per_epoch)))
+        means = " ".join(f"{k[:-5]} {float(loss_sums[k]) / max(updates, 1):.3g}"
+                         for k in ["critic_loss", "worker_loss", "planner_loss"] if k in loss_sums)
+        status = (f"env steps {trainer.env_steps} | {updates / max(in_epoch, 1e-9):.1f} updates/s | {means} | "
+                  f"epoch ETA {format_duration(epoch_eta)} | run ETA {format_duration(epoch_eta + epochs_after * per_epoch)}")
         if self.bar is not None:
-            self.bar.bar_format = f"epoch {trainer.epoch + 1}/{s.epochs} {{bar:12}} cycle {{n}}/{{total}} | {status}"
+            self.bar.set_description_str(f"epoch {trainer.epoch + 1}/{s.epochs}", refresh=False)
+            self.bar.set_postfix_str(status, refresh=False)
             self.bar.update(cycle - self.bar.n)
-        elif now - self.last_plain_line >= self.PLAIN_EVERY_SECONDS:
-            self.last_plain_line = now
+        elif now - self.last_line >= self.PLAIN_EVERY_SECONDS:
+            self.last_line = now
             print(f"  epoch {trainer.epoch + 1}/{s.epochs} cycle {cycle}/{s.cycles} | {status}", flush=True)
 
     def epoch_done(self, row: dict) -> None:
-        """The epoch's line, which stays on screen above the bar."""
         if self.bar is not None:
-            self.bar.clear()
-        print(f"epoch {row['epoch']:3d}/{self.s.epochs} | env steps {row['env_steps']:9d} | success "
+            self.bar.clear()  # the epoch's line stays on screen above the bar
+        print(f"epoch {row['epoch']:3d}/{self.trainer.s.epochs} | env steps {row['env_steps']:9d} | success "
               f"{row['success_rate']:.3f} | critic {row['critic_loss']:.4f} | {row['epoch_seconds']:6.1f} s (collect "
               f"{row['collect_seconds']:.1f}, update {row['update_seconds']:.1f}, eval {row['eval_seconds']:.1f})",
               flush=True)
@@ -1327,36 +1162,58 @@ class Progress:
         return self.trainer.wall_seconds - self.wall_seconds_at_start
 
     def out_of_time(self) -> bool:
-        """Called at each epoch end: starts the next epoch's clock and says whether to stop."""
-        now = time.perf_counter()
-        self.epoch_seconds.append(now - self.epoch_started)
-        self.epoch_started, self.updates_at_epoch_start = now, self.trainer.updates
-        stop = (bool(self.s.minutes) and self.trained_seconds() >= 60 * self.s.minutes
-                and self.trainer.epoch < self.s.epochs)
-        if self.bar is not None and not stop:
-            self.bar.bar_format = f"epoch {self.trainer.epoch + 1}/{self.s.epochs} {{bar:12}} cycle {{n}}/{{total}}"
-            self.bar.reset()
-        if stop:
-            self.close()
-            print(f"mhrl: stopping after epoch {self.trainer.epoch}: --minutes {self.s.minutes:g} reached "
-                  f"({self.trained_seconds() / 60:.1f} min)" + (f"; continue with --resume {self.s.save}" if self.s.save else ""),
-                  flush=True)
-            return True
-        return False
-
-    def close(self) -> None:
+        """At each epoch end, after its files: start the next epoch's clock; stop for --minutes?"""
+        trainer, s, now = self.trainer, self.trainer.s, time.perf_counter()
+        self.epoch_seconds, self.epoch_started, self.updates_at_start = now - self.epoch_started, now, trainer.updates
         if self.bar is not None:
-            self.bar.close()
-            self.bar = None
+            self.bar.reset()
+        if not (s.minutes and self.trained_seconds() >= 60 * s.minutes and trainer.epoch < s.epochs):
+            return False
+        print(f"mhrl: stopping after epoch {trainer.epoch}: --minutes {s.minutes:g} reached "
+              f"({self.trained_seconds() / 60:.1f} min)" + (f"; continue with --resume {s.save}" if s.save else ""),
+              flush=True)
+        return True
+
+
+def run(trainer: Trainer) -> None:
+    """Train with progress on screen. After each epoch the checkpoint, then the log: the checkpoint
+    holds every row, so a resume rewrites the log from it. An interrupt loses the epoch in progress."""
+    s, progress = trainer.s, Progress(trainer)
+
+    def after_cycle(cycle: int, loss_sums: dict) -> None:
+        progress.cycle_done(cycle, loss_sums)
+        bad = next((k for k, v in loss_sums.items() if not math.isfinite(float(v))), None)
+        if bad:
+            raise TrainingDiverged(f"training diverged: {bad} became {float(loss_sums[bad])} in epoch "
+                                   f"{trainer.epoch + 1}, cycle {cycle} (try a smaller --lr or --reg)")
+
+    def after_epoch(row: dict) -> bool:
+        progress.epoch_done(row)
+        if s.save:
+            write_atomically(s.save, "checkpoint", lambda f: torch.save(trainer.state_dict(), f), "wb")
+        if s.log:
+            write_csv(s.log, trainer.log_rows)
+        return progress.out_of_time()
+
+    try:
+        trainer.train(after_cycle, after_epoch)
+    except (EOFError, ConnectionError):  # a pipe to an AsyncVectorEnv worker, or stdout's (main handles that)
+        workers = {p.sentinel: p for p in getattr(trainer.envs, "processes", [])}
+        ended = multiprocessing.connection.wait(list(workers), timeout=1)  # a worker's end may lag its pipe's
+        if not ended:
+            raise
+        workers[ended[0]].join()
+        raise RunFailed(f"env worker process {workers[ended[0]].pid} ended (exit code "
+                        f"{workers[ended[0]].exitcode})") from None
+    finally:
+        if progress.bar is not None:
+            progress.bar.close()
 
 
 # ==================================================================================================
-# Checkpoints and the CSV log.
+# Checkpoints and logs: provenance, atomic writes, and one check of what a checkpoint holds.
 # ==================================================================================================
-CHECKPOINT_FORMAT = "mhrl-checkpoint"
-
-
-CHECKPOINT_VERSION = 1
+CHECKPOINT_FORMAT, CHECKPOINT_VERSION = "mhrl-checkpoint", 1
 
 
 def describe(error: BaseException) -> str:
@@ -1365,62 +1222,97 @@ def describe(error: BaseException) -> str:
     return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
 
 
-def write_epoch_files(trainer: "Trainer", log_path: str, save_path: str) -> None:
-    """After each epoch: the checkpoint, then the log. In that order because the checkpoint holds every
-    row, so a resume rewrites the log from it. The whole log, by rename: never half written, and a
-    column added since an old checkpoint (a resume with a newer mhrl.py) gets its own header entry
-    instead of misaligning the rows."""
-    if save_path:
-        save_checkpoint(trainer, save_path)
-    if log_path:
-        write_csv(log_path, trainer.log_rows)
-
-
 @functools.lru_cache(maxsize=None)
 def code_provenance(path: str = __file__) -> dict:
     """Which code makes a run, for every log row and checkpoint: the sha256 (first 12 hex digits) of
     the mhrl.py that runs; the git commit when that file is committed there and unchanged since ('',
-    e.g. for an edited file or a snapshot outside git); the torch version; whether the CPU has
-    AMX-BF16 (the precision column says what ran)."""
-    path = os.path.abspath(path)
+    e.g. for an edited file or a copy outside git); the torch version; whether the CPU has AMX-BF16."""
+    folder, name = os.path.split(os.path.abspath(path))
     with open(path, "rb") as f:
         digest = hashlib.sha256(f.read()).hexdigest()[:12]
-    folder, name = os.path.split(path)
 
     def git(*args) -> Optional[str]:
-        try:
+        with contextlib.suppress(OSError, subprocess.SubprocessError):
             done = subprocess.run(["git", "-C", folder, *args], capture_output=True, text=True, timeout=10)
-        except (OSError, subprocess.SubprocessError):
-            return None
-        return done.stdout.strip() if done.returncode == 0 else None
+            return done.stdout.strip() if done.returncode == 0 else None
 
     commit = git("rev-parse", "HEAD")
-    committed_unchanged = (commit is not None and git("ls-files", "--error-unmatch", "--", name) is not None
-                           and git("diff", "--quiet", "HEAD", "--", name) is not None)
-    return {"code_sha256": digest, "code_commit": commit if committed_unchanged else "",
+    unchanged = commit and None not in (git("ls-files", "--error-unmatch", name), git("diff", "--quiet", "HEAD", name))
+    return {"code_sha256": digest, "code_commit": commit if unchanged else "",
             "torch_version": str(torch.__version__), "cpu_amx": cpu_has_amx_bf16()}
 
 
-def save_checkpoint(trainer: Trainer, path: str) -> None:
-    """Write to a temporary file, then rename: a run killed mid-write keeps the previous checkpoint,
-    and a write that fails (a full disk) leaves the previous checkpoint and no temporary file."""
+def write_atomically(path: str, what: str, write: Callable, mode: str = "w") -> None:
+    """write(f) into a temporary file, then rename it to path: a run killed or a disk full mid-write
+    keeps the previous file whole and leaves no temporary file."""
     temporary = f"{path}.tmp{os.getpid()}"
     try:
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        with open(temporary, "wb") as f:
-            torch.save(trainer.state_dict(), f)
+        with open(temporary, mode, **({"newline": ""} if mode == "w" else {})) as f:
+            write(f)
             f.flush()
-            os.fsync(f.fileno())  # on disk before the rename makes it the checkpoint
+            os.fsync(f.fileno())  # on disk before the rename makes it the file
         os.replace(temporary, path)
     except BaseException as error:  # Ctrl-C in the middle, too
         with contextlib.suppress(OSError):
             os.remove(temporary)
         if isinstance(error, Exception):
-            raise RunFailed(f"cannot write checkpoint '{path}' ({describe(error)})") from error
+            raise RunFailed(f"cannot write {what} '{path}' ({describe(error)})") from error
         raise
 
 
+def write_csv(path: str, rows: list[dict]) -> None:
+    """The whole log at once, so that a column added since an old checkpoint gets its header entry."""
+    def write(f):
+        if rows:
+            writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))
+            writer.writeheader()
+            writer.writerows(rows)
+    write_atomically(path, "log", write)
+
+
+def mismatch(saved, expected, where: str = "") -> Optional[str]:
+    """Where a state read from a file differs in kind from `expected`, a state of the same parts: a
+    part missing, a tensor of another shape or dtype (the replay buffer's may hold any number of
+    episodes), a value of another type. None if nowhere."""
+    if isinstance(expected, dict):
+        if not isinstance(saved, dict):
+            return f"{where} is not a dictionary"
+        for key, value in expected.items():
+            inner = f"{where}.{key}" if where else str(key)
+            found = f"{inner} is missing" if key not in saved else mismatch(saved[key], value, inner)
+            if found:
+                return found
+    elif isinstance(expected, torch.Tensor):
+        episodes = where.startswith("training.buffer.data.")  # (episodes, T or T + 1, size)
+        if not isinstance(saved, torch.Tensor) or (saved.dtype, saved.shape[episodes:]) != (
+                expected.dtype, expected.shape[episodes:]):
+            found = f"{tuple(saved.shape)} {saved.dtype}" if isinstance(saved, torch.Tensor) else type(saved).__name__
+            wanted = ", ".join(map(str, ("any",) * episodes + tuple(expected.shape[episodes:])))
+            return f"{where} is {found}, expected ({wanted}) {expected.dtype}"
+    elif isinstance(expected, (bool, str, list)):
+        if type(saved) is not type(expected):
+            return f"{where} is {saved!r}, not a {type(expected).__name__}"
+    elif isinstance(expected, (int, float)) and (isinstance(saved, bool) or not isinstance(saved, (int, float))):
+        return f"{where} is {saved!r}, not a number"
+    return None
+
+
+def settings_from_checkpoint(state: dict) -> Settings:
+    """The settings a checkpoint was saved with, checked as the command line's are. Names this
+    mhrl.py does not know are ignored; settings an older checkpoint lacks take their defaults."""
+    defaults = dataclasses.asdict(Settings())
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in state["settings"].items() if k in defaults}
+    problem = mismatch(values, {k: v for k, v in defaults.items() if k in values and v is not None})
+    if problem:
+        raise UsageError("--" + problem.replace("_", "-"))
+    settings = Settings(**values)
+    check_settings(settings)
+    return settings
+
+
 def load_checkpoint(path: str) -> dict:
+    """A checkpoint, its format, version and settings checked (its tensors: by `restore`)."""
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint '{path}' does not exist")
     try:
@@ -1432,92 +1324,36 @@ def load_checkpoint(path: str) -> dict:
     if state.get("version") != CHECKPOINT_VERSION:
         raise UsageError(f"'{path}' is an mhrl checkpoint of version {state.get('version')}; "
                          f"this mhrl.py reads version {CHECKPOINT_VERSION}")
-    missing = [part for part in ("settings", "agent", "training") if not isinstance(state.get(part), dict)]
-    if missing:
-        raise UsageError(f"checkpoint '{path}' has no {missing[0]} part: it is damaged")
+    problem = mismatch(state, {"settings": {}, "agent": {}, "training": {}})
+    if problem:
+        raise UsageError(f"checkpoint '{path}' is damaged: {problem}")
     try:
         settings_from_checkpoint(state)
     except UsageError as error:
         raise UsageError(f"checkpoint '{path}' holds invalid settings: {error}") from None
-    return state  # its tensors are checked against the networks they are loaded into, by `restore`
-
-
-def has_type(value, type_name: str) -> bool:
-    """Whether a value read from a checkpoint fits a Settings field of this (annotation) type."""
-    if type_name == "bool" or isinstance(value, bool):
-        return type_name == "bool" and isinstance(value, bool)
-    if type_name == "Optional[float]" and value is None:
-        return True
-    return isinstance(value, {"int": int, "str": str, "tuple": (tuple, list)}.get(type_name, (int, float)))
-
-
-def settings_from_checkpoint(state: dict) -> Settings:
-    """The settings a checkpoint was saved with, checked as the command line's are. Names this
-    mhrl.py does not know are ignored; settings an older checkpoint lacks take their defaults."""
-    fields = {f.name: f for f in dataclasses.fields(Settings)}
-    values = {k: v for k, v in state["settings"].items() if k in fields}
-    for name, value in values.items():
-        if not has_type(value, str(fields[name].type)):
-            raise UsageError(f"--{name.replace('_', '-')} is {value!r}, not of type {fields[name].type}")
-    settings = Settings(**values)
-    check_settings(settings)
-    return settings
-
-
-def mismatch(saved, expected, where: str = "") -> Optional[str]:
-    """Where a state read from a checkpoint differs in kind from `expected`, a state of the same
-    parts and shapes (the replay buffer's arrays may hold any number of episodes): a part missing, a
-    tensor of another shape or dtype, a counter that is not a number. None if nowhere."""
-    if isinstance(expected, dict):
-        if not isinstance(saved, dict):
-            return f"{where} is not a dictionary"
-        for key, value in expected.items():
-            inner = f"{where}.{key}" if where else str(key)
-            if key not in saved:
-                return f"{inner} is missing"
-            found = mismatch(saved[key], value, inner)
-            if found:
-                return found
-    elif isinstance(expected, torch.Tensor):
-        episodes = where.startswith("training.buffer.data.")  # (episodes, T or T + 1, size)
-        shape = (lambda t: tuple(t.shape[1:])) if episodes else (lambda t: tuple(t.shape))
-        if not isinstance(saved, torch.Tensor) or saved.dtype != expected.dtype or saved.ndim != expected.ndim \
-                or shape(saved) != shape(expected):
-            found = f"{tuple(saved.shape)} {saved.dtype}" if isinstance(saved, torch.Tensor) else type(saved).__name__
-            wanted = ("any",) * episodes + shape(expected)
-            return f"{where} is {found}, expected ({', '.join(map(str, wanted))}) {expected.dtype}"
-    elif isinstance(expected, (int, float)) and not isinstance(expected, bool):
-        if isinstance(saved, bool) or not isinstance(saved, (int, float)):
-            return f"{where} is {saved!r}, not a number"
-    return None
+    return state
 
 
 def restore(trainer: Trainer, state: dict, path: str, training: bool = True) -> None:
     """Load a checkpoint into a trainer built from its settings: networks and normalisers, and for a
-    resume (training=True) also optimisers, buffer, counters, log rows and random states. A part
-    that is missing or does not fit the settings is a UsageError naming it."""
+    resume (training=True) optimisers, buffer, counters, log rows and random states too."""
     expected = {"agent": trainer.agent.state_dict(with_training_state=training),
                 "training": trainer.state_dict()["training"] if training else {"epoch": 0}}
     problem = mismatch(state, expected)
-    rows = state["training"].get("log_rows")
-    if problem is None and training and not (isinstance(rows, list) and all(isinstance(r, dict) for r in rows)):
+    if problem is None and training and not all(isinstance(row, dict) for row in state["training"]["log_rows"]):
         problem = "training.log_rows is not a list of rows"
     if problem:
         raise UsageError(f"checkpoint '{path}' does not fit its own settings: {problem}")
     try:
-        if training:
-            trainer.load_state_dict(state)
-        else:
-            trainer.agent.load_state_dict(state["agent"])
+        trainer.load_state_dict(state) if training else trainer.agent.load_state_dict(state["agent"])
     except Exception as error:  # noqa: BLE001 - whatever a damaged file makes torch or numpy raise
         raise UsageError(f"checkpoint '{path}' cannot be loaded: {describe(error)}") from None
 
 
-def load_trained(path: str, state: Optional[dict] = None, **changes) -> "Trainer":
-    """The trained agent of a checkpoint, in a Trainer built from the checkpoint's own settings with
-    `changes` (e.g. eval_episodes=100, threads=1), networks and normalisers loaded and checked by
-    `restore`. Its epoch is the checkpoint's. `state` is the checkpoint if already read with
-    load_checkpoint(path). The caller opens the envs it needs (open_envs) and closes the trainer."""
+def load_trained(path: str, state: Optional[dict] = None, **changes) -> Trainer:
+    """The trained agent of a checkpoint (state: the checkpoint if already read), in a Trainer of the
+    checkpoint's settings with `changes` (e.g. eval_episodes=100), at the checkpoint's epoch. The
+    caller opens the envs it needs (open_envs) and closes the trainer."""
     state = load_checkpoint(path) if state is None else state
     settings = dataclasses.replace(settings_from_checkpoint(state), **changes)
     check_settings(settings)
@@ -1531,39 +1367,17 @@ def load_trained(path: str, state: Optional[dict] = None, **changes) -> "Trainer
     return trainer
 
 
-def write_csv(path: str, rows: list[dict]) -> None:
-    """The whole log at once (empty for a new run; a resumed run's rows), by rename: never half written."""
-    temporary = f"{path}.tmp{os.getpid()}"
-    try:
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        with open(temporary, "w", newline="") as f:
-            if rows:
-                writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))
-                writer.writeheader()
-                writer.writerows(rows)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(temporary, path)
-    except BaseException as error:
-        with contextlib.suppress(OSError):
-            os.remove(temporary)
-        if isinstance(error, OSError):
-            raise RunFailed(f"cannot write log '{path}' ({describe(error)})") from error
-        raise
-
-
 # ==================================================================================================
-# A run's files are its own (README, Checkpoints): locks, and what a fresh run or a resume may take.
+# A run's files are its own: what a fresh run or a resume may take, and a lock while it runs.
 # ==================================================================================================
 def same_file(a: str, b: str) -> bool:
-    try:
+    with contextlib.suppress(OSError):
         return bool(a and b) and os.path.samefile(a, b)
-    except OSError:
-        return False
+    return False
 
 
 def log_holds_rows_of(path: str, rows: list[dict]) -> bool:
-    """Whether the CSV at path is empty or absent, or holds the first rows of `rows`, as the log of
+    """Whether the CSV at path is absent or empty, or holds the first rows of `rows`, as the log of
     the run whose checkpoint holds them does (a row is logged just after its checkpoint is written)."""
     if not os.path.exists(path) or os.path.getsize(path) == 0:
         return True
@@ -1577,10 +1391,9 @@ def log_holds_rows_of(path: str, rows: list[dict]) -> bool:
 
 
 def hold_lock(path: str, flag: str, held: contextlib.ExitStack) -> None:
-    """Hold an exclusive flock on PATH.lock until `held` closes, so that no two runs write one file.
-    The kernel drops the lock when its process ends, however it ends; a lock file left by a killed
-    run is free to take. Creating it also proves the folder writable. On a file system without
-    flock (some network ones) the run goes on unlocked."""
+    """Lock PATH.lock until `held` closes, so that no two runs write one file: flock on POSIX, a byte
+    lock on Windows, dropped by the OS when the process ends however it ends. Creating it also proves
+    the folder writable. Where the file system has no locks, the run goes on unlocked."""
     lock_path = path + ".lock"
     while True:
         try:
@@ -1588,14 +1401,23 @@ def hold_lock(path: str, flag: str, held: contextlib.ExitStack) -> None:
         except OSError as error:
             raise UsageError(f"{flag} '{path}' cannot be written: {error.strerror} ({lock_path})") from None
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            try:
+                import fcntl
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except ImportError:
+                import msvcrt  # Windows; neither module: an ImportError, and no lock
+                msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
+        except (BlockingIOError, PermissionError):
+            holder = b""
+            with contextlib.suppress(OSError):
+                holder = os.read(fd, 32)
             os.close(fd)
-            raise UsageError(f"{flag} '{path}' is in use by another mhrl run (pid {holder}); "
+            raise UsageError(f"{flag} '{path}' is in use by another mhrl run (pid {holder.decode().strip() or '?'}); "
                              "wait for it to end, or choose another file") from None
-        except OSError:
+        except (OSError, ImportError):  # no locks here: nothing to hold
             os.close(fd)
+            with contextlib.suppress(OSError):
+                os.remove(lock_path)
             return
         with contextlib.suppress(OSError):
             if os.stat(lock_path).st_ino == os.fstat(fd).st_ino:
@@ -1618,38 +1440,33 @@ def claim_run_files(s: Settings, state: Optional[dict], held: contextlib.ExitSta
     the lock. Returns the settings with both paths made absolute, as the checkpoint records them."""
     paths = {}
     for flag, path in (("--save", s.save), ("--log", s.log)):
-        if not path:
-            continue
-        path = os.path.abspath(path)
-        if os.path.isdir(path):
-            raise UsageError(f"{flag} '{path}' is a folder; give a file name")
-        if path in paths.values():
-            raise UsageError(f"--log and --save are the same file '{path}'")
-        folder = os.path.dirname(path)
-        try:
-            os.makedirs(folder, exist_ok=True)
-        except OSError as error:
-            why = "it is a file" if isinstance(error, FileExistsError) else error.strerror
-            raise UsageError(f"{flag} '{path}': cannot create its folder '{folder}' ({why})") from None
-        hold_lock(path, flag, held)
-        paths[flag] = path
+        if path:
+            path, folder = os.path.abspath(path), os.path.dirname(os.path.abspath(path))
+            if os.path.isdir(path):
+                raise UsageError(f"{flag} '{path}' is a folder; give a file name")
+            if path in paths.values():
+                raise UsageError(f"--log and --save are the same file '{path}'")
+            try:
+                os.makedirs(folder, exist_ok=True)
+            except OSError as error:
+                why = "it is a file" if isinstance(error, FileExistsError) else error.strerror
+                raise UsageError(f"{flag} '{path}': cannot create its folder '{folder}' ({why})") from None
+            hold_lock(path, flag, held)
+            paths[flag] = path
     save, log = paths.get("--save", ""), paths.get("--log", "")
-    if s.overwrite:
-        return dataclasses.replace(s, save=save, log=log)
-    if save and os.path.exists(save) and os.path.getsize(save) and not (state and same_file(save, s.resume)):
+    if not s.overwrite and save and os.path.exists(save) and os.path.getsize(save) \
+            and not (state and same_file(save, s.resume)):
         raise UsageError(f"--save '{save}' already exists (another run's checkpoint?); choose another file, "
                          "resume it with --resume, or give --overwrite to replace it")
-    if log and not log_holds_rows_of(log, state["training"]["log_rows"] if state else []):
+    if not s.overwrite and log and not log_holds_rows_of(log, state["training"]["log_rows"] if state else []):
         raise UsageError(f"--log '{log}' already holds rows of another run; choose another file, "
                          "or give --overwrite to replace it")
     return dataclasses.replace(s, save=save, log=log)
 
 
-# A resume may change these (README, --resume). The invocation's own ones come from the command line
-# (their defaults if not given), never from the checkpoint; the others keep the run's unless given.
+# What a resume may change. The invocation's own settings come from the command line (their defaults
+# if not given), never from the checkpoint; the others keep the run's unless given.
 INVOCATION_SETTINGS = {"threads", "vector", "overwrite", "minutes"}
-
-
 RESUME_MAY_CHANGE = INVOCATION_SETTINGS | {"epochs", "log", "save", "resume", "precision"}
 
 
@@ -1663,169 +1480,64 @@ def resumed_settings(asked: Settings, given: set[str], state: dict) -> Settings:
         may = ", ".join("--" + n.replace("_", "-") for n in sorted(RESUME_MAY_CHANGE - {"resume"}))
         raise UsageError(f"--{clash[0].replace('_', '-')} differs from the run being resumed; "
                          f"a resumed run keeps its settings (only {may} may change)")
-    if "log" in given or not saved.log or same_file(asked.resume, saved.save) or asked.overwrite:
-        log = asked.log if "log" in given else saved.log
-    else:
+    if not ("log" in given or not saved.log or same_file(asked.resume, saved.save) or asked.overwrite):
         raise UsageError(f"'{asked.resume}' is not the checkpoint its run saves to ('{saved.save}'), so the "
                          f"run's log '{saved.log}' may have gone on without it: give this resume a --log of its "
                          "own, or --overwrite to rewrite that one from the checkpoint")
-    return dataclasses.replace(saved, resume=asked.resume, log=log, save=asked.save if "save" in given else asked.resume,
-                               epochs=asked.epochs if "epochs" in given else saved.epochs,
-                               precision=asked.precision if "precision" in given else saved.precision,
+    return dataclasses.replace(saved, resume=asked.resume, save=asked.save if "save" in given else asked.resume,
+                               **{n: getattr(asked if n in given else saved, n) for n in ("log", "epochs", "precision")},
                                **{n: getattr(asked, n) for n in INVOCATION_SETTINGS})
 
 
 # ==================================================================================================
-# Processes and signals: Ctrl-C and SIGTERM, env worker processes.
-# ==================================================================================================
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, as batch systems and Ray stop a job: handled as Ctrl-C is, exit code 143."""
-
-
-def _raise_terminated(signum, frame):
-    raise Terminated()
-
-
-def stop_on_sigterm() -> Callable[[], None]:
-    """Let SIGTERM stop main as Ctrl-C does (envs closed, env processes ended, one line). Returns the
-    function that puts the previous handler back. Only the main thread may set handlers: elsewhere
-    SIGTERM keeps its default."""
-    try:
-        previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    except ValueError:
-        return lambda: None
-    return lambda: signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
-
-
-@contextlib.contextmanager
-def signals_deferred():
-    """Hold SIGINT and SIGTERM back while env worker processes are forked: a worker starts with them
-    blocked and unblocks them in quiet_child_process; this process gets them when the block ends."""
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
-def parent_death_signal(signum: int) -> Callable[[], None]:
-    """A function that makes the Linux kernel send `signum` to the process calling it when that
-    process's parent dies, however it dies (prctl PR_SET_PDEATHSIG); a no-op elsewhere. libc is
-    loaded here, so that a child that calls it between fork and exec only makes the system call."""
-    if not sys.platform.startswith("linux"):
-        return lambda: None
-    prctl = ctypes.CDLL(None, use_errno=True).prctl
-    return lambda: prctl(1, int(signum))  # 1 = PR_SET_PDEATHSIG
-
-
-def quiet_child_process() -> None:
-    """First thing in every env worker process (ShardedVectorEnv's, AsyncVectorEnv's). Ctrl-C reaches
-    the terminal's whole process group, but only the main process acts on it: it stops and closes
-    its workers, which would otherwise each print a KeyboardInterrupt traceback. SIGTERM ends a
-    worker at once and quietly (the default, not the handler inherited from main). On Linux a worker
-    is also killed when the main process dies, even by SIGKILL (prctl PR_SET_PDEATHSIG); elsewhere
-    ShardedVectorEnv's workers exit when their pipe closes."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    with contextlib.suppress(OSError, AttributeError):
-        parent_death_signal(signal.SIGKILL)()
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
-
-
-def close_quietly(envs) -> None:
-    """Close an env or a vector env whatever state an interrupt left it in: a worker may be mid-step
-    or gone (EOFError). An AsyncVectorEnv interrupted inside step_wait, some replies read and some
-    not, hangs or mixes replies up in a graceful close; so its workers, which hold nothing worth
-    saving, are ended with SIGTERM (terminate=True). Workers that will not close are killed."""
-    gym = import_gymnasium()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            if isinstance(envs, gym.vector.AsyncVectorEnv):
-                envs.close(terminate=True)
-            else:
-                envs.close()
-        except Exception:  # noqa: BLE001
-            for process in getattr(envs, "processes", []):
-                if process.is_alive():
-                    process.kill()
-            envs.closed = True  # gymnasium's flag: its __del__ would try (and fail) to close again
-
-
-# ==================================================================================================
-# Presets: schedules, never the method's maths.
-# ==================================================================================================
-# 'paper' is the authors' schedule, the flags' own defaults. 'laptop' is the schedule that
-# results/tune_laptop.py chose by success per wall-clock minute on two CPU cores, for each env family
-# it found one for (results/README.md, "Choosing the laptop schedule"). A preset sets only the flags of
+# Presets: schedules, never the method's maths. 'paper' is the authors' schedule, the flags' own
+# defaults; 'laptop' is the schedule chosen by success per wall-clock minute on two CPU cores, for
+# the env family a study found one for (results/README.md). A preset sets only the flags of
 # PRESET_SETTINGS, and only those not on the command line.
+# ==================================================================================================
 PRESET_SETTINGS = {"cycles", "episodes", "updates", "batch_size", "eval_episodes", "vector"}
-
-
 PRESETS: dict[str, dict[str, dict]] = {
     "paper": {},
-    # PointMaze: the study's winner (results/tune_laptop/pointmaze_medium_diverse_gr_hier). Fetch has none:
-    # no schedule of its study left chance within 30 minutes (results/README.md).
     "laptop": {"PointMaze": {"cycles": 10, "episodes": 2, "updates": 40, "batch_size": 256, "eval_episodes": 20,
-                             "vector": "sync"}},
+                             "vector": "sync"}},  # Fetch has none: none of the study's left chance in 30 min
 }
-
-
-def env_family(env: str) -> str:
-    return next((f for f in ("Fetch", "PointMaze", "HandManipulate") if env.startswith(f)), env)
 
 
 def apply_preset(s: Settings, given: set[str]) -> Settings:
     """The settings with the preset's schedule for the env's family, except for the flags given."""
-    if s.preset == "paper":
-        return s
-    schedules = PRESETS[s.preset]
-    if env_family(s.env) not in schedules:
-        raise UsageError(f"--preset {s.preset} has schedules for {', '.join(schedules)}, not for '{s.env}': "
-                         "use --preset paper, or give the schedule flags (results/README.md says why)")
-    return dataclasses.replace(s, **{k: v for k, v in schedules[env_family(s.env)].items() if k not in given})
+    family = next((f for f in ("Fetch", "PointMaze", "HandManipulate") if s.env.startswith(f)), s.env)
+    if s.preset != "paper" and family not in PRESETS[s.preset]:
+        raise UsageError(f"--preset {s.preset} has schedules for {', '.join(PRESETS[s.preset])}, not for "
+                         f"'{s.env}': use --preset paper, or give the schedule flags (results/README.md says why)")
+    return dataclasses.replace(s, **{k: v for k, v in PRESETS[s.preset].get(family, {}).items() if k not in given})
 
 
 # ==================================================================================================
 # The command line: settings checked, parsed, and main.
 # ==================================================================================================
+RULES = [("at least 1", lambda v: v >= 1, ["epochs", "cycles", "episodes", "batch_size", "buffer_size", "hidden",
+          "metric_dim", "asym_heads", "small_hidden", "capable_hidden", "capable_layers", "hops", "replan_every"]),
+         ("0 or more", lambda v: v >= 0, ["updates", "eval_episodes", "flat_acting_every", "plan_delay", "threads",
+                                          "minutes", "reg", "action_noise", "action_penalty"]),
+         ("in [0, 1]", lambda v: 0 <= v <= 1, ["rho", "relabel_prob", "random_action_prob"]),
+         ("> 0", lambda v: v > 0, ["lr", "clip_obs", "clip_normalised", "std_floor"]),
+         ("in (0, 1)", lambda v: 0 < v < 1, ["gamma"]), ("at most 16 (the paper uses 1-4)", lambda v: v <= 16, ["hops"])]
+
+
 def check_settings(s: Settings) -> None:
-    for f in dataclasses.fields(s):  # settings from a checkpoint or from code, too, not just the command line
+    """Settings from the command line, a checkpoint or code; each problem a UsageError of one line."""
+    for f in dataclasses.fields(s):
         value, flag = getattr(s, f.name), "--" + f.name.replace("_", "-")
         if f.metadata["choices"] and value not in f.metadata["choices"]:
             raise UsageError(f"{flag} must be one of {', '.join(f.metadata['choices'])}, got {value!r}")
-        if isinstance(value, float) and not math.isfinite(value):  # nan passes every < and > test below
+        if isinstance(value, float) and not math.isfinite(value):  # nan passes every test below
             raise UsageError(f"{flag} must be a finite number, got {value}")
-    positive = ["epochs", "cycles", "episodes", "batch_size", "buffer_size", "hidden", "metric_dim",
-                "asym_heads", "small_hidden", "capable_hidden", "capable_layers", "hops", "replan_every"]
-    for name in positive:
-        if getattr(s, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(s, name)}")
-    for name in ["updates", "eval_episodes", "flat_acting_every", "plan_delay", "threads", "minutes"]:
-        if getattr(s, name) < 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(s, name)}")
-    if s.hops > 16:
-        raise UsageError(f"--hops {s.hops} is far beyond the paper's 1-4; use at most 16")
-    if s.reg is not None and not (s.reg >= 0 and math.isfinite(s.reg)):
-        raise UsageError(f"--reg (lambda) must be a finite number >= 0, got {s.reg}")
-    if not 0 < s.gamma < 1:
-        raise UsageError(f"--gamma must lie in (0, 1), got {s.gamma}")
-    for name in ["rho", "relabel_prob", "random_action_prob"]:
-        if not 0 <= getattr(s, name) <= 1:
-            raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(s, name)}")
-    for name in ["lr", "clip_obs", "clip_normalised", "std_floor"]:
-        if not getattr(s, name) > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be > 0, got {getattr(s, name)}")
-    if s.action_noise < 0 or s.action_penalty < 0:
-        raise UsageError("--action-noise and --action-penalty must be >= 0")
-    if s.agent == "flat" and s.reg:
-        raise UsageError("--reg > 0 needs --agent hier: the flat baseline has no regulariser")
-    if s.agent == "flat" and (s.replan_every != 1 or s.plan_delay):
-        raise UsageError("--replan-every and --plan-delay need --agent hier: the flat baseline has no planner")
-
-
-METAVARS = {"env": "ID", "log": "PATH", "save": "PATH", "eval": "PATH", "resume": "PATH", "benchmark": "IDS",
-            "export_worker": ("CKPT", "OUT")}
+        for must, holds, names in RULES:
+            if f.name in names and value is not None and not holds(value):
+                raise UsageError(f"{flag} must be {must}, got {value}")
+    if s.agent == "flat" and (s.reg or s.replan_every != 1 or s.plan_delay):
+        raise UsageError("--reg > 0, --replan-every and --plan-delay need --agent hier: the flat baseline has no "
+                         "regulariser and no planner")
 
 
 def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
@@ -1833,24 +1545,15 @@ def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
     resume keeps its run's settings except those given, even when given at their default)."""
     import argparse
     parser = argparse.ArgumentParser(prog="mhrl.py", description=__doc__.split("\n\n")[0].replace("\n", " "),
-                                     formatter_class=lambda prog: argparse.HelpFormatter(prog, max_help_position=38, width=200))
+                                     formatter_class=lambda prog: argparse.HelpFormatter(prog, max_help_position=38,
+                                                                                         width=200))
     for f in dataclasses.fields(Settings):
-        flag = "--" + f.name.replace("_", "-")
         default = "" if f.default in ("", None, ()) or f.default is False else f" [{f.default}]"
-        if str(f.type) == "bool":  # a switch: --overwrite, not --overwrite true
-            parser.add_argument(flag, dest=f.name, action="store_true", default=argparse.SUPPRESS,
-                                help=f.metadata["help"] + default)
-            continue
-        if f.metadata["nargs"]:  # --export-worker CKPT OUT
-            parser.add_argument(flag, dest=f.name, nargs=f.metadata["nargs"], default=argparse.SUPPRESS,
-                                help=f.metadata["help"], metavar=METAVARS[f.name])
-            continue
-        kind = {"int": int, "float": float, "str": str, "Optional[float]": float}[str(f.type)]
+        kind = {"bool": {"action": "store_true"}, "tuple": {"nargs": 2, "metavar": ("CKPT", "OUT")}}.get(
+            f.type, {"type": {"int": int, "str": str}.get(f.type, float), "choices": f.metadata["choices"]})
         # SUPPRESS: a flag not on the command line leaves no attribute, so the namespace is what was given.
-        parser.add_argument(flag, dest=f.name, type=kind, default=argparse.SUPPRESS,
-                            choices=f.metadata["choices"], help=f.metadata["help"] + default,
-                            metavar=METAVARS.get(f.name, "{" + ",".join(f.metadata["choices"] or []) + "}"
-                                                 if f.metadata["choices"] else kind.__name__.upper()))
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, default=argparse.SUPPRESS,
+                            help=f.metadata["help"] + default, **kind)
 
     def error(message: str):
         raise UsageError(message)
@@ -1860,29 +1563,34 @@ def parse_args(argv: Optional[list[str]] = None) -> tuple[Settings, set[str]]:
     return Settings(**given), set(given)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, as batch systems and Ray stop a job: handled as Ctrl-C is, exit code 143."""
+
+
+def terminate(signum, frame):
+    raise Terminated()
+
+
 def main(argv: Optional[list[str]] = None) -> int:
-    restore_sigterm = stop_on_sigterm()
+    with contextlib.suppress(ValueError):  # only the main thread may set it; elsewhere SIGTERM keeps its default
+        previous_sigterm = signal.signal(signal.SIGTERM, terminate)
     try:
         with contextlib.ExitStack() as held:  # the locks on the run's files, released however main ends
             settings, given = parse_args(argv)
-            if not settings.benchmark:  # a benchmark applies each of its envs' schedules itself
-                settings = apply_preset(settings, given)
+            settings = apply_preset(settings, given)
             check_settings(settings)
             torch.set_num_threads(update_threads(settings))
             if settings.export_worker:
                 return export_worker(*settings.export_worker)
             if settings.eval:
                 return evaluate_checkpoint(settings, given)
-            if settings.benchmark:
-                return benchmark(settings, given)
             state = load_checkpoint(settings.resume) if settings.resume else None
             if state is not None:
                 settings = resumed_settings(settings, given, state)
             settings = claim_run_files(settings, state, held)
             if settings.precision == "bf16" and not cpu_has_bf16_products():
                 print("mhrl.py: warning: bf16 products on a CPU without AMX-BF16 or AVX512-BF16 run about 50x slower "
-                      "than fp32"
-                      + (" (the resumed run used bf16: give --precision fp32 to switch)" if state else ""),
+                      "than fp32" + (" (the resumed run used bf16: give --precision fp32 to switch)" if state else ""),
                       file=sys.stderr)
             trainer = Trainer(settings)
             try:
@@ -1894,29 +1602,27 @@ def main(argv: Optional[list[str]] = None) -> int:
                         return 0
                 if settings.log:  # a new log, or the resumed run's rows as of its checkpoint
                     write_csv(settings.log, trainer.log_rows)
-                trainer.train(settings.log, settings.save)
+                run(trainer)
             finally:
                 trainer.close()
             return 0
     except UsageError as error:
         print(f"mhrl.py: error: {error}", file=sys.stderr)
         return 2
-    except TrainingDiverged as error:
-        print(f"mhrl.py: training diverged: {error}; the log keeps every finished epoch. "
-              "Try a smaller --lr or --reg.", file=sys.stderr)
-        return 1
-    except RunFailed as error:
-        print(f"mhrl.py: error: {error}; the last checkpoint and log rows are intact", file=sys.stderr)
+    except (TrainingDiverged, RunFailed) as error:
+        print(f"mhrl.py: {'' if isinstance(error, TrainingDiverged) else 'error: '}{error}; the last checkpoint and "
+              "log rows are intact", file=sys.stderr)
         return 1
     except KeyboardInterrupt as stop:
-        name = "SIGTERM" if isinstance(stop, Terminated) else "SIGINT"
+        name, code = ("SIGTERM", 143) if isinstance(stop, Terminated) else ("SIGINT", 130)
         print(f"mhrl.py: interrupted ({name}); the last checkpoint and log rows are intact", file=sys.stderr)
-        return 143 if isinstance(stop, Terminated) else 130
+        return code
     except BrokenPipeError:  # stdout's reader has gone (`| head`): stop quietly, as Unix tools do
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
         return 141
     finally:
-        restore_sigterm()
+        if "previous_sigterm" in locals():
+            signal.signal(signal.SIGTERM, previous_sigterm)
 
 
 EVAL_TAKES = {"eval", "eval_episodes", "seed", "episodes", "vector", "threads", "precision", "replan_every",
@@ -1924,32 +1630,29 @@ EVAL_TAKES = {"eval", "eval_episodes", "seed", "episodes", "vector", "threads", 
 
 
 def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
+    """--eval: the checkpoint's agent, as saved, on deterministic episodes of --seed."""
     state = load_checkpoint(settings.eval)
     saved = settings_from_checkpoint(state)
-    # The checkpoint's own settings make the agent: a flag that would change them is refused rather
-    # than ignored; one that repeats them (--env of the checkpoint's env) is harmless.
     conflicting = sorted(n for n in given - EVAL_TAKES if getattr(settings, n) != getattr(saved, n))
-    if conflicting:
-        name = conflicting[0]
-        takes = ", ".join("--" + n.replace("_", "-") for n in sorted(EVAL_TAKES - {"eval"}))
+    if conflicting:  # a flag that would change the agent is refused rather than ignored
+        name, takes = conflicting[0], ", ".join("--" + n.replace("_", "-") for n in sorted(EVAL_TAKES - {"eval"}))
         raise UsageError(f"--{name.replace('_', '-')} {getattr(settings, name)} differs from the checkpoint's "
                          f"{getattr(saved, name)}: --eval evaluates the checkpoint as saved (it takes {takes})")
     trainer = load_trained(settings.eval, state, eval_episodes=settings.eval_episodes, seed=settings.seed,
-                           **{n: getattr(settings, n) for n in ("episodes", "vector", "precision", "replan_every",
-                                                                "plan_delay") if n in given})
-    saved = trainer.s
+                           **{n: getattr(settings, n) for n in EVAL_TAKES - {"eval", "eval_episodes", "seed"}
+                              if n in given})
+    s = trainer.s
     try:
         trainer.open_envs()
-        success = evaluate(trainer.agent, trainer.eval_envs, trainer.info, saved.eval_episodes,
-                           np.random.default_rng([saved.seed, 2]))
+        success = evaluate(trainer.agent, trainer.eval_envs, trainer.info, s.eval_episodes,
+                           np.random.default_rng([s.seed, 2]))
     finally:
         trainer.close()
-    epoch = state["training"]["epoch"]
-    every = "at every step" if saved.replan_every == 1 else f"every {saved.replan_every} steps"
-    late = f", {saved.plan_delay} step{'s' * (saved.plan_delay != 1)} late" if saved.plan_delay else ""
-    planning = f", a plan {every}{late}" if (saved.replan_every, saved.plan_delay) != (1, 0) else ""  # Alg. 3: not said
-    print(f"{saved.env} {saved.agent} agent, {saved.worker} worker, epoch {epoch}: "
-          f"success rate {success:.3f} over {saved.eval_episodes} episodes{planning}")
+    every = "at every step" if s.replan_every == 1 else f"every {s.replan_every} steps"
+    late = f", {s.plan_delay} step{'s' * (s.plan_delay != 1)} late" if s.plan_delay else ""
+    planning = f", a plan {every}{late}" if (s.replan_every, s.plan_delay) != (1, 0) else ""  # Alg. 3: not said
+    print(f"{s.env} {s.agent} agent, {s.worker} worker, epoch {trainer.epoch}: "
+          f"success rate {success:.3f} over {s.eval_episodes} episodes{planning}")
     return 0
 
 
@@ -1958,17 +1661,16 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
 # critic stay elsewhere). ONNX, read by onnxruntime and most device runtimes.
 # ==================================================================================================
 class StandaloneWorker(nn.Module):
-    """pi_ll as a device runs it: raw observation (B, S) and raw goal (B, G) in, raw action (B, A) out,
-    with the normalisers as constants and the quadrant ensemble's routing inside. The same numbers as
-    the agent's worker on normalised inputs, scaled by max_action (Agent.act without noise). A
-    hierarchy's worker is sent subgoals, D(z_w^(N)) in the env's goal units, and normalises them
-    without the clips, as Agent.act passes them unclamped; a flat worker gets the env's goal, clipped."""
+    """pi_ll as a device runs it: raw observation (B, S) and goal (B, G) in, raw action (B, A) out, the
+    normalisers and the quadrant routing inside: Agent.act without noise, times max_action. A
+    hierarchy's worker is sent subgoals D(z_w^(N)) in the env's goal units and normalises them without
+    the clips, as Agent.act passes them unclamped; a flat one is sent the goal, clipped as usual."""
 
     def __init__(self, agent: Agent):
         super().__init__()
         self.worker, self.state_norm, self.goal_norm = agent.worker, agent.state_norm, agent.goal_norm
-        self.routes, self.max_action = agent.s.worker == "quadrants", agent.info.max_action
-        self.gets_subgoals = agent.hierarchical
+        self.routes, self.gets_subgoals = agent.s.worker == "quadrants", agent.hierarchical
+        self.max_action = agent.info.max_action
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         quadrant = quadrant_of(observation) if self.routes else None
@@ -1976,130 +1678,46 @@ class StandaloneWorker(nn.Module):
         return self.worker(self.state_norm(observation), goal, quadrant) * self.max_action
 
 
-def seconds_per_call(call: Callable[[], object], repeats: int = 300) -> float:
-    """The median time of one call, after a few to warm up."""
-    for _ in range(10):
-        call()
-    times = []
-    for _ in range(repeats):
-        tick = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - tick)
-    return float(np.median(times))
-
-
 def export_worker(checkpoint: str, out: str) -> int:
-    """--export-worker CKPT OUT: write the checkpoint's worker to OUT (ONNX), check that onnxruntime
-    gives its actions on a real observation, and print its size and the time of one action on one
-    thread beside that of one plan (e2, the N hops, the decoder) that the cloud side computes."""
+    """--export-worker CKPT OUT: the checkpoint's worker as one ONNX file, checked in onnxruntime
+    against the agent's own action on a real observation."""
     try:
-        import onnx  # noqa: F401  (torch.onnx's exporter needs onnx and onnxscript)
         import onnxruntime
-        import onnxscript  # noqa: F401
+        import onnxscript  # noqa: F401  (torch.onnx's exporter needs onnx and onnxscript)
     except ImportError as error:
         raise UsageError(f"--export-worker needs onnx, onnxscript and onnxruntime, and {error.name} is missing: "
                          "pip install -r results/requirements.txt") from None
     trainer = load_trained(checkpoint, precision="fp32", threads=1)  # a device computes in fp32
     try:
         agent, info = trainer.agent, trainer.info
-        device = StandaloneWorker(agent).eval()
         obs, _ = trainer.env.reset(seed=0)
         observation, final_goal = (obs[k][None].astype(np.float32) for k in ("observation", "desired_goal"))
         with torch.no_grad():  # what the device is sent: a hierarchy's subgoal in the env's units, or the goal
             goal = (agent.goal_norm.denormalise(agent.plan(observation, final_goal)) if agent.hierarchical
                     else torch.from_numpy(final_goal))
-            expected = agent.act(observation, final_goal) * info.max_action  # the in-process action
-        observation = torch.from_numpy(observation)
-        batch = torch.export.Dim("batch")
-        exporter_log = logging.getLogger("torch.onnx")
+            expected = agent.act(observation, final_goal) * info.max_action
+        exporter_log, batch = logging.getLogger("torch.onnx"), torch.export.Dim("batch")
         level, exporter_log.level = exporter_log.level, logging.ERROR  # its notes on ops this model lacks
         try:
             with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():  # the exporter's progress
                 warnings.simplefilter("ignore")
-                torch.onnx.export(device, (observation, goal), out, input_names=["observation", "goal"],
-                                  output_names=["action"], dynamic_shapes=({0: batch}, {0: batch}), dynamo=True,
-                                  external_data=False)  # one file: the weights inside
+                torch.onnx.export(StandaloneWorker(agent).eval(), (torch.from_numpy(observation), goal), out,
+                                  input_names=["observation", "goal"], output_names=["action"], dynamo=True,
+                                  dynamic_shapes=({0: batch}, {0: batch}), external_data=False)
         except OSError as error:
             raise UsageError(f"cannot write '{out}' ({describe(error)})") from None
         finally:
             exporter_log.setLevel(level)
-        options = onnxruntime.SessionOptions()
-        options.intra_op_num_threads = options.inter_op_num_threads = 1
-        session = onnxruntime.InferenceSession(out, options, providers=["CPUExecutionProvider"])
-        feed = {"observation": observation.numpy(), "goal": goal.numpy()}
-        with torch.no_grad(), torch_threads(1):
-            difference = float(np.abs(session.run(None, feed)[0] - expected).max())
-            onnx_seconds = seconds_per_call(lambda: session.run(None, feed))
-            torch_seconds = seconds_per_call(lambda: device(observation, goal))
-            plan_seconds = (seconds_per_call(lambda: agent.plan(observation.numpy(), final_goal))
-                            if agent.hierarchical else None)
+        session = onnxruntime.InferenceSession(out, providers=["CPUExecutionProvider"])
+        difference = np.abs(session.run(None, {"observation": observation, "goal": goal.numpy()})[0] - expected).max()
     finally:
         trainer.close()
-    parameters = sum(p.numel() for p in device.worker.parameters())
-    print(f"{out}: the {agent.s.worker} worker of {checkpoint} ({info.env_id}), {parameters} parameters, "
-          f"{os.path.getsize(out) / 1024:.1f} kB")
-    print(f"  inputs: observation (B, {info.state_dim}) and goal (B, {info.goal_dim}), float32 in the env's units"
-          + (" (the goal: the subgoal the planner sends, normalised inside without the clips)" if agent.hierarchical
-             else "") + f"; output: action (B, {info.action_dim}) in [-{info.max_action:g}, {info.max_action:g}]")
-    print(f"  onnxruntime against the agent's own action on a real observation: largest difference {difference:.1e}")
-    print(f"  one action, one thread: onnxruntime {1e6 * onnx_seconds:.0f} us, torch {1e6 * torch_seconds:.0f} us"
-          + (f"; one plan in torch (e2, {agent.s.hops} hops, decoder): {1e6 * plan_seconds:.0f} us"
-             if plan_seconds is not None else "; a flat agent has no planner"))
-    print("  a device needs an ONNX runtime (onnxruntime, or any that reads this opset) and this file, nothing else")
-    return 0
-
-
-# ==================================================================================================
-# Benchmark: one epoch per env, timed, with the FLOPs of an update.
-# ==================================================================================================
-def count_update_flops(trainer: Trainer) -> float:
-    """Matrix-multiply FLOPs (forward and backward) of one update, counted by torch, on a copy of
-    the agent so that the run being measured is not changed by the count."""
-    from torch.utils.flop_counter import FlopCounterMode
-    agent, rng, s = copy.deepcopy(trainer.agent), np.random.default_rng(0), trainer.s
-    buffer = trainer.buffer
-    batch = sample_her_transitions(buffer.data, buffer.size, s.batch_size, rng, s.relabel_prob, trainer.reward_fn)
-    triplets = sample_triplets(buffer.data, buffer.size, s.batch_size, rng) if s.lam > 0 else None
-    with FlopCounterMode(display=False) as counter:
-        agent.update(batch, triplets)
-    return counter.get_total_flops()
-
-
-def benchmark(settings: Settings, given: set[str] = frozenset()) -> int:
-    """One epoch per env at the given settings (a preset's schedule is that env family's); the
-    figures are the CSV's timing columns. With --precision auto, each env is timed in fp32 and,
-    where the CPU has bf16 products in hardware, in bf16 too."""
-    if settings.precision == "auto":  # both where bf16 is fast: the figures that AUTO_PICKS_BF16 weighs
-        precisions = ["fp32", "bf16"] if cpu_has_bf16_products() else ["fp32"]
-    else:
-        precisions = [settings.precision]
-    # Every env's settings first, so that a wrong one is refused before any epoch runs.
-    runs = [apply_preset(dataclasses.replace(settings, env=env_id.strip(), epochs=1, benchmark="", log="",
-                                             save="", precision=precision), given)
-            for env_id in settings.benchmark.split(",") for precision in precisions]
-    lines, schedules = [], {}
-    for s in runs:
-        trainer = Trainer(s)
-        try:
-            row = trainer.train()[-1]
-            gflop = count_update_flops(trainer) / 1e9
-        finally:
-            trainer.close()
-        schedules[s.env] = (f"{s.cycles} cycles x {s.episodes} episodes x {s.updates} updates of {s.batch_size}, "
-                            f"{s.eval_episodes} eval episodes")
-        lines.append(f"{s.env:34s} {s.precision:>5s} {row['epoch_seconds']:7.1f} {row['collect_seconds']:7.1f} "
-                     f"{row['update_seconds']:7.1f} {row['eval_seconds']:6.1f} "
-                     f"{row['env_steps'] / row['collect_seconds']:8.0f} "
-                     f"{row['updates'] / row['update_seconds']:7.2f} {1000 * row['update_seconds'] / row['updates']:7.1f} "
-                     f"{gflop:6.2f} {gflop * row['updates'] / row['update_seconds']:7.1f}")
-    print(f"\nbenchmark: --agent {settings.agent} --worker {settings.worker} --hops {settings.hops} "
-          f"--reg {settings.lam:g}, {settings.preset} preset, {update_threads(settings)} torch threads"
-          + ("" if cpu_has_bf16_products() else "; no AMX-BF16 or AVX512-BF16 here: fp32 only"))
-    for env, schedule in schedules.items():
-        print(f"  {env}: {schedule}")
-    print(f"{'env':34s} {'prec':>5s} {'epoch s':>7s} {'collect':>7s} {'update':>7s} {'eval':>6s} {'steps/s':>8s} "
-          f"{'upd/s':>7s} {'ms/upd':>7s} {'GFLOP/u':>6s} {'GFLOPS':>7s}")
-    print("\n".join(lines))
+    print(f"{out}: the {agent.s.worker} worker of {checkpoint} ({info.env_id}), "
+          f"{sum(p.numel() for p in agent.worker.parameters())} parameters, {os.path.getsize(out) / 1024:.1f} kB\n"
+          f"  inputs: observation (B, {info.state_dim}) and goal (B, {info.goal_dim}), float32 in the env's units"
+          + (" (the goal: the subgoal the planner sends)" if agent.hierarchical else "")
+          + f"; output: action (B, {info.action_dim}) in [-{info.max_action:g}, {info.max_action:g}]\n"
+          f"  onnxruntime against the agent's own action on a real observation: largest difference {difference:.1e}")
     return 0
 
 

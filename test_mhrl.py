@@ -18,6 +18,7 @@ import copy
 import csv
 import dataclasses
 import hashlib
+import io
 import math
 import os
 import re
@@ -1272,6 +1273,20 @@ def test_every_log_row_and_checkpoint_names_the_code_that_made_it(tmp_path, fini
     assert edited["code_commit"] == "" and edited["code_sha256"] != digest
 
 
+def test_every_log_row_records_the_settings_that_make_the_run(finished_run):
+    """A CSV read alone says which run it is: task, agent, worker, critic, hops, lambda, seed, schedule
+    and batch size, as the checkpoint's settings hold them."""
+    checkpoint, log = finished_run
+    row, saved = read_csv(log)[0], torch.load(checkpoint, weights_only=True)["settings"]
+    assert {k: row[k] for k in ["env", "agent", "worker", "critic", "hops", "lam", "seed"]} == {
+        "env": "FetchPush-v4", "agent": "hier", "worker": "small", "critic": "mrn", "hops": "2", "lam": "1.0",
+        "seed": str(saved["seed"])}
+    assert {k: int(row[k]) for k in ["cycles", "episodes", "updates_per_cycle", "batch_size", "eval_episodes"]} == {
+        "cycles": CYCLES, "episodes": EPISODES, "updates_per_cycle": UPDATES, "batch_size": BATCH,
+        "eval_episodes": TINY_SCHEDULE["eval_episodes"]}
+    assert int(row["updates"]) == CYCLES * UPDATES  # the counter, not the setting
+
+
 # ==================================================================================================
 # The edge split: a plan every K steps, plans D steps late, the worker exported alone
 # ==================================================================================================
@@ -1507,7 +1522,7 @@ def test_a_failed_save_keeps_the_previous_checkpoint_and_leaves_no_temporary_fil
 
 
 # ==================================================================================================
-# Interrupts and processes: SIGPIPE, SIGINT, SIGTERM, SIGKILL, a dying shard
+# Interrupts and processes: SIGPIPE, SIGINT, SIGTERM, SIGKILL, a dying env worker
 # ==================================================================================================
 MHRL = os.path.join(HERE, "mhrl.py")
 
@@ -1594,25 +1609,68 @@ def test_a_reader_that_stops_reading_ends_the_run_quietly_with_exit_code_141(tmp
     assert run.returncode == 141 and err == b"", err.decode()
 
 
-def test_a_shard_process_that_dies_is_named_in_a_one_line_error():
-    """When a ShardedVectorEnv process dies (here: SIGKILL), the next step raises RunFailed, one line
-    naming the process and how it ended (not an EOFError traceback, not a hang); close() still works."""
-    envs = mhrl.ShardedVectorEnv("FetchPush-v4", 2, 2)
+def test_an_async_env_worker_that_dies_ends_the_run_with_a_one_line_error_naming_it(tmp_path):
+    """When an AsyncVectorEnv worker dies mid-run (here: SIGKILL), the run exits 1 with one line that
+    names the process (not a traceback, not a hang, not mistaken for a closed stdout), its last
+    checkpoint whole and no process left."""
+    process, children = start_long_run(tmp_path, "async"), []
     try:
-        envs.reset(seed=[1, 2])
-        victim = envs.processes[1]
-        os.kill(victim.pid, signal.SIGKILL)
-        victim.join(5)
-        with pytest.raises(mhrl.RunFailed) as failure:
-            envs.step(np.zeros((2, 4), np.float32))
-        message = str(failure.value)
-        assert str(victim.pid) in message and "SIGKILL" in message and "\n" not in message, message
+        wait_for_first_epoch(process, tmp_path / "run.csv")
+        children = children_of(process.pid)
+        workers = [pid for pid in children if "resource_tracker" not in open(f"/proc/{pid}/cmdline").read()]
+        assert len(workers) == 2, children
+        os.kill(workers[1], signal.SIGKILL)
+        _, err = communicate_or_show_where_it_waits(process, timeout=60)
+        assert process.returncode == 1, err
+        assert f"env worker process {workers[1]} ended" in one_error_line(err) and "intact" in err, err
+        assert within(5, lambda: not any(alive(pid) for pid in children)), [parent_of(pid) for pid in children]
     finally:
-        envs.close()
-    assert not any(process.is_alive() for process in envs.processes)
+        end_process_group(process, children)
+    assert torch.load(tmp_path / "run.pt", weights_only=True)["training"]["epoch"] >= 1
 
 
-INTERRUPTS = [("shards", signal.SIGINT), ("shards", signal.SIGTERM), ("async", signal.SIGINT), ("sync", signal.SIGTERM)]
+# The run of a machine without POSIX-only modules: mhrl's own `import fcntl` fails (the standard library's
+# subprocess and multiprocessing, which need it on Linux only, are imported first), os.sched_getaffinity
+# is gone, ctypes loads no library (no prctl), and multiprocessing starts processes by spawn, as on
+# macOS and Windows. The script's top level runs again in every spawned worker.
+PORTABILITY_SCRIPT = """
+import ctypes, multiprocessing, os, subprocess, sys
+import gymnasium_robotics, torch  # they load their own libraries
+sys.modules["fcntl"] = None  # import fcntl: ImportError
+del os.sched_getaffinity
+def no_library(*args, **kwargs):
+    raise OSError("no libc here")
+ctypes.CDLL = no_library
+sys.path.insert(0, sys.argv[1])
+import mhrl
+if __name__ == "__main__":
+    multiprocessing.set_start_method("spawn")
+    sys.exit(mhrl.main(sys.argv[2:]))
+"""
+
+
+@pytest.mark.parametrize("vector", ["sync", "async"])
+def test_mhrl_imports_and_trains_without_posix_only_modules_and_with_spawned_env_workers(tmp_path, vector):
+    """Windows has no fcntl and no prctl, and macOS and Windows start processes by spawn: a run there
+    trains, writes its files, resumes, and logs the numbers of an ordinary in-process run (its
+    evaluation episodes run on the collection envs, in both vector modes)."""
+    script = tmp_path / "portable.py"
+    script.write_text(PORTABILITY_SCRIPT)
+    log, checkpoint = tmp_path / f"{vector}.csv", tmp_path / f"{vector}.pt"
+    args = ["--env", "FetchPush-v4", *TINY, "--precision", "fp32", "--threads", "1", "--vector", vector]
+    for extra in (["--epochs", "1", "--log", str(log), "--save", str(checkpoint)],
+                  ["--resume", str(checkpoint), "--epochs", "2"]):
+        done = subprocess.run([sys.executable, str(script), HERE, *args, *extra], capture_output=True, text=True,
+                              cwd=tmp_path, timeout=300)
+        assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    assert [int(row["epoch"]) for row in read_csv(log)] == [1, 2]
+    assert sorted(os.listdir(tmp_path)) == sorted(["portable.py", log.name, checkpoint.name])  # no lock left
+    reference = tmp_path / "reference" / "run.csv"
+    assert mhrl.main([*args[:-1], "sync", "--epochs", "2", "--log", str(reference)]) == 0
+    assert numbers(read_csv(log)) == numbers(read_csv(reference))
+
+
+INTERRUPTS = [("sync", signal.SIGINT), ("async", signal.SIGINT), ("async", signal.SIGTERM), ("sync", signal.SIGTERM)]
 # Planner diagnostics are float32 numpy means, which were seen to differ in the last bit between an
 # interrupted-and-resumed run and an uninterrupted one; every other column must match exactly.
 DIAGNOSTIC_COLUMNS = {"bound_gap", "subgoal_to_goal", "subgoal_to_achieved"}
@@ -1646,7 +1704,8 @@ def test_interrupted_runs_stop_cleanly_and_resume_as_if_never_interrupted(tmp_pa
         for (vector, signum), (folder, process, children) in runs.items():
             wait_for_first_epoch(process, folder / "run.csv")
             children += children_of(process.pid)
-            assert len(children) == (0 if vector == "sync" else 2), (vector, children)
+            # async: two env workers, and the resource tracker of the spawn start method
+            assert len(children) == (0 if vector == "sync" else 3), (vector, children)
             if signum == signal.SIGINT:
                 os.killpg(process.pid, signum)
             else:
@@ -1686,9 +1745,9 @@ def test_interrupted_runs_stop_cleanly_and_resume_as_if_never_interrupted(tmp_pa
 def test_a_run_holds_its_files_while_it_runs_and_killed_outright_leaves_no_process_behind(tmp_path, capsys):
     """While a run trains, another run may not write its --save or --log (not even with --overwrite)
     nor resume its checkpoint: one line says the file is in use. SIGKILL to its main process (no
-    chance to clean up) leaves no shard process alive and no lock held: the checkpoint resumes."""
+    chance to clean up) leaves no env worker process alive and no lock held: the checkpoint resumes."""
     log, checkpoint = tmp_path / "run.csv", tmp_path / "run.pt"
-    process, children = start_long_run(tmp_path, "shards"), []
+    process, children = start_long_run(tmp_path, "async"), []
     try:
         wait_for_first_epoch(process, log)
         for args in (["--save", str(checkpoint), "--log", str(tmp_path / "other.csv"), "--overwrite"],
@@ -1698,7 +1757,7 @@ def test_a_run_holds_its_files_while_it_runs_and_killed_outright_leaves_no_proce
                                            "--epochs", "1", *args])
             assert rc == 2 and "in use" in one_error_line(err), err
         children = children_of(process.pid)
-        assert len(children) == 2, children
+        assert len(children) == 3, children  # two env workers and the resource tracker
         os.kill(process.pid, signal.SIGKILL)
         process.wait(timeout=10)
         assert within(5, lambda: not any(alive(pid) for pid in children)), [parent_of(pid) for pid in children]
@@ -1772,7 +1831,7 @@ def test_bf16_rounds_only_hidden_products_and_keeps_heads_distances_losses_and_a
         assert torch.allclose(losses[key], reference_losses[key], rtol=0.03, atol=1e-3), key
 
 
-def test_auto_precision_is_bf16_only_where_the_cpu_has_amx_bf16_and_the_evidence_is_in(tmp_path, monkeypatch):
+def test_auto_precision_is_bf16_only_where_the_cpu_has_amx_bf16(tmp_path, monkeypatch):
     amd = tmp_path / "amd"
     amd.write_text("processor\t: 0\nflags\t\t: fpu sse sse2 avx avx2 fma\n")
     sapphire = tmp_path / "sapphire"
@@ -1783,15 +1842,13 @@ def test_auto_precision_is_bf16_only_where_the_cpu_has_amx_bf16_and_the_evidence
     assert mhrl.cpu_has_amx_bf16(str(sapphire))
     assert not mhrl.cpu_has_amx_bf16(str(zen4))  # bf16 dot products, no matrix engine: auto stays fp32
     assert not mhrl.cpu_has_amx_bf16(str(tmp_path / "missing"))  # not Linux: no detection, fp32
-    # Where bf16 is not emulated (the warning's and --benchmark's test): AMX or AVX512-BF16, not AVX2 alone.
+    # Where bf16 is not emulated (the warning's test): AMX or AVX512-BF16, not AVX2 alone.
     assert [mhrl.cpu_has_bf16_products(str(cpu)) for cpu in (amd, sapphire, zen4, tmp_path / "missing")] == \
         [False, True, True, False]
-    for evidence in [False, True]:  # AUTO_PICKS_BF16: whether results/precision_ab showed equal learning
-        monkeypatch.setattr(mhrl, "AUTO_PICKS_BF16", evidence)
-        for has_amx in [False, True]:
-            monkeypatch.setattr(mhrl, "cpu_has_amx_bf16", lambda: has_amx)
-            assert mhrl.resolve_precision("auto") == ("bf16" if evidence and has_amx else "fp32")
-            assert mhrl.resolve_precision("fp32") == "fp32" and mhrl.resolve_precision("bf16") == "bf16"
+    for has_amx in [False, True]:
+        monkeypatch.setattr(mhrl, "cpu_has_amx_bf16", lambda: has_amx)
+        assert mhrl.resolve_precision("auto") == ("bf16" if has_amx else "fp32")
+        assert mhrl.resolve_precision("fp32") == "fp32" and mhrl.resolve_precision("bf16") == "bf16"
 
 
 def test_the_log_and_checkpoint_record_the_precision_used_and_a_resume_keeps_it(tmp_path, capsys, monkeypatch):
@@ -1839,18 +1896,6 @@ def test_a_preset_fills_the_schedule_flags_not_given_and_the_log_and_checkpoint_
                                                                                     ("laptop", 2 * CYCLES * 4)]
     rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", "--preset", "laptop", "--epochs", "1"])
     assert rc == 2 and err.count("\n") == 1 and "--preset laptop has schedules for PointMaze, not for 'FetchPush-v4'" in err
-
-
-def test_benchmark_applies_the_preset_of_each_env_it_times_not_of_the_default_env(capsys, monkeypatch):
-    # The default --env is FetchPush, which has no laptop schedule: the benchmark must not refuse a
-    # PointMaze benchmark for it, and must time PointMaze at PointMaze's schedule.
-    monkeypatch.setitem(mhrl.PRESETS, "laptop", TINY_PRESET)
-    rc, out, err = run_main(capsys, ["--benchmark", "PointMaze_Medium_Diverse_GR-v3", "--preset", "laptop",
-                                     "--updates", "2", "--hidden", "32", "--threads", "1", "--precision", "fp32"])
-    assert rc == 0 and err == ""
-    assert "laptop preset" in out and UPDATES != 2
-    assert (f"{CYCLES} cycles x {EPISODES} episodes x 2 updates of {BATCH}, "
-            f"{TINY_SCHEDULE['eval_episodes']} eval episodes") in out
 
 
 def test_the_presets_set_only_schedule_flags_the_same_ones_for_every_env_family_and_paper_is_the_defaults():
@@ -1904,7 +1949,9 @@ def test_progress_off_a_terminal_is_a_plain_line_at_most_once_a_minute_with_cycl
         clock.now += 25
         trainer.updates += 10
         trainer.env_steps += 100
-        progress.cycle_done(cycle, {"critic_loss": torch.tensor(0.125), "worker_loss": torch.tensor(2.5)})
+        # loss sums over the epoch's updates so far: the line shows their means
+        progress.cycle_done(cycle, {"critic_loss": torch.tensor(0.125 * 10 * cycle),
+                                    "worker_loss": torch.tensor(2.5 * 10 * cycle)})
         lines += [line for line in capsys.readouterr().out.splitlines() if line]
     assert len(lines) == 2 and not any("\r" in line for line in lines)
     first, second = lines
@@ -1913,6 +1960,34 @@ def test_progress_off_a_terminal_is_a_plain_line_at_most_once_a_minute_with_cycl
     assert "critic 0.125" in first and "worker 2.5" in first
     assert "epoch ETA 1m15s" in first and "run ETA 4m35s" in first
     assert "cycle 4/4" in second and "epoch ETA 0m00s" in second and "run ETA 3m20s" in second
+
+
+def test_progress_on_a_terminal_is_a_tqdm_bar_of_the_epochs_cycles_and_epoch_lines_stay_above_it(
+        capsys, monkeypatch):
+    pytest.importorskip("tqdm")
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    terminal = Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    trainer = type("FakeTrainer", (), {})()
+    trainer.s = tiny_settings(env="FetchPush-v4", epochs=3, cycles=4, updates=10)
+    trainer.epoch, trainer.updates, trainer.env_steps, trainer.wall_seconds = 0, 0, 0, 0.0
+    progress = mhrl.Progress(trainer)
+    assert progress.bar is not None and progress.bar.total == 4
+    for cycle in range(1, 3):
+        trainer.updates += 10
+        progress.cycle_done(cycle, {"critic_loss": torch.tensor(1.0 * cycle)})
+    assert progress.bar.n == 2 and "epoch 1/3" in terminal.getvalue() and "critic 0.1" in terminal.getvalue()
+    row = {"epoch": 1, "env_steps": 200, "success_rate": 0.5, "critic_loss": 0.1, "epoch_seconds": 2.0,
+           "collect_seconds": 1.0, "update_seconds": 0.5, "eval_seconds": 0.5}
+    progress.epoch_done(row)
+    assert "epoch   1/3 | env steps       200 | success 0.500" in capsys.readouterr().out  # on stdout, not the bar's
+    progress.out_of_time()
+    assert progress.bar.n == 0  # the next epoch's bar starts empty
+    progress.bar.close()
 
 
 def test_minutes_counts_the_training_clock_the_log_reports_not_the_time_between_epochs(capsys, monkeypatch):

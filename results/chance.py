@@ -1,8 +1,8 @@
-"""Chance levels for results/stats.py: the success rate of the zero action, by the env's success flag
-at the last step of each episode (as mhrl.py evaluates), over EPISODES episodes with reset seeds
-0, 1, ... (shared/reference-implementation.md measured FetchPush-v4 the same way: 5.5% of 200).
+"""Chance levels for results/stats.py (its CHANCE): the success rate of the zero action, by the env's
+success flag at the last step of each episode (as mhrl.py evaluates), over EPISODES episodes with
+reset seeds 0, 1, ...
 
-    python results/chance.py FetchPickAndPlace-v4 FetchSlide-v4 HandManipulateEggRotate-v1
+    python results/chance.py FetchPush-v4 FetchPickAndPlace-v4 FetchSlide-v4 HandManipulateEggRotate-v1
 """
 from __future__ import annotations
 

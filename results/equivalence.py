@@ -7,7 +7,7 @@ Both versions train the same six small fixed-seed fp32 runs, one of each agent (
 small, capable and quadrant workers; MRN and concat critics; FetchPush and PointMaze; lambda 0, 0.5
 and 1; 2 and 3 hops), two epochs each, in one process and one thread each, and every column of the
 two logs is compared to the last digit, except the wall times and the provenance columns (which say
-which code ran). A version that has --flat-acting-every runs it at 1, every epoch, as versions before
+which code ran), and the settings columns that only one of the logs has. A version that has --flat-acting-every runs it at 1, every epoch, as versions before
 it did. If every log is identical, the script prints the line to add to results/equivalences.txt and
 exits 0; otherwise it names the first column that differs and exits 1. About a minute on two cores.
 """
@@ -23,9 +23,10 @@ import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOT_COMPARED = {"collect_seconds", "update_seconds", "eval_seconds", "epoch_seconds", "wall_seconds",
-                "code_sha256", "code_commit", "torch_version", "cpu_amx",
-                # settings columns that a version may lack, at their defaults here
-                "flat_acting_every", "replan_every", "plan_delay"}
+                "code_sha256", "code_commit", "torch_version", "cpu_amx"}
+# Settings columns that an older version's log lacks: compared where both logs have them.
+SETTINGS_COLUMNS = {"flat_acting_every", "replan_every", "plan_delay", "env", "agent", "worker", "critic", "hops",
+                    "lam", "seed", "cycles", "episodes", "updates_per_cycle", "batch_size", "eval_episodes"}
 SCHEDULE = ["--cycles", "2", "--episodes", "2", "--updates", "4", "--batch-size", "64", "--eval-episodes", "4",
             "--epochs", "2", "--precision", "fp32", "--threads", "1", "--seed", "3", "--vector", "sync",
             "--hidden", "64"]
@@ -73,6 +74,8 @@ def first_difference(old_log: str, new_log: str) -> str | None:
         return f"{len(old)} rows against {len(new)}"
     for epoch, (a, b) in enumerate(zip(old, new), 1):
         for key in sorted((set(a) | set(b)) - NOT_COMPARED):
+            if key in SETTINGS_COLUMNS and not (key in a and key in b):
+                continue
             if a.get(key) != b.get(key):
                 return f"epoch {epoch}, {key}: {a.get(key)!r} against {b.get(key)!r}"
     return None

@@ -1,7 +1,7 @@
 """Figure 3 of the paper on its five tasks (Sec. 5.3.1: with the small worker the hierarchy beats the
-flat agent), from the logs of results/fig3/<task>/<method>/seed<N>.csv (jobs: results/jobs_fig3*.txt).
+flat agent), from the logs of results/fig3/<task>/<method>/seed<N>.csv (jobs: results/fig3/jobs.txt).
 
-    python results/fig3.py               # the table, rliable's aggregate, the pilots, results/fig3.png and fig3_aggregate.png
+    python results/fig3.py               # the table, the aggregate, the pilots, fig3/fig3.png, fig3/aggregate.png
     python results/fig3.py --follow-up   # the jobs-file lines of the seeds that follow the pilots
     python results/fig3.py --aggregate-over fig3/fetchpush fig3/pointmaze   # the aggregate over some tasks only
 
@@ -21,12 +21,12 @@ over seeds with its 95% band to the epoch every run of the task reached, and the
 level. A run that went on past that epoch (a pilot, before its follow-up seeds ran fewer epochs)
 continues as a thin dashed line of its own.
 
-The pilots (issue item 4; fixed before any pilot ran): on each task of PILOTS, seed 0 of flat and of
+The pilots (the rule fixed before any pilot ran): on each task of PILOTS, seed 0 of flat and of
 hier λ=1 at the authors' schedule. The hierarchy has *left chance* at the first epoch e at which its
 success (100 evaluation episodes) is at least the zero-action chance level + LEFT_CHANCE_BY, there
 and at the next evaluation: two in a row, so that one lucky evaluation does not count (0.05 is five
 more successes in 100 episodes than the zero action, and e.g. 5/100 has a 95% Clopper-Pearson lower
-end of 0.016). The seeds that follow run e + EPOCHS_PAST epochs (the issue: at least 4 past e). A
+end of 0.016). The seeds that follow run e + EPOCHS_PAST epochs (at least 4 past e). A
 pilot whose hierarchy has not left chance by its last epoch says so, with its minutes per epoch.
 """
 from __future__ import annotations
@@ -53,8 +53,8 @@ TASKS = {  # the paper's Fig. 3 order: folder under results/ -> (env, title)
 }
 METHODS = ["flat", "hier_reg0", "hier_reg1"]
 HIERARCHIES = ["hier_reg0", "hier_reg1"]
-FIGURE = os.path.join(RESULTS, "fig3.png")
-AGGREGATE_FIGURE = os.path.join(RESULTS, "fig3_aggregate.png")
+FIGURE = os.path.join(RESULTS, "fig3", "fig3.png")
+AGGREGATE_FIGURE = os.path.join(RESULTS, "fig3", "aggregate.png")
 STYLES = {"flat": "tab:blue", "hier_reg0": "tab:orange", "hier_reg1": "tab:green"}
 PILOTS = ["fig3/pickandplace", "fig3/slide", "fig3/eggrotate"]
 LEFT_CHANCE_BY = 0.05  # success above the zero action's that counts as having left chance
@@ -100,6 +100,7 @@ def table(equivalences: str = stats.EQUIVALENCES) -> list[str]:
             continue
         flat = logs.get("flat", [])
         flat_scores = stats.final_scores(flat) if flat else None
+        flat_interval = stats.iqm_interval(flat_scores, task, "flat", "final") if flat else None
         flat_ready = flat and len(flat) >= stats.SEEDS_FOR_A_VERDICT
         for method in METHODS:
             runs = logs.get(method, [])
@@ -108,13 +109,14 @@ def table(equivalences: str = stats.EQUIVALENCES) -> list[str]:
                 continue
             scores = stats.final_scores(runs)
             ready = len(runs) >= stats.SEEDS_FOR_A_VERDICT
-            interval = stats.iqm_interval(scores)
+            interval = stats.iqm_interval(scores, task, method, "final")  # the claims table's, seeded alike
             score = stats.fmt(*interval) if ready else f"pending ({len(runs)} of {stats.SEEDS_FOR_A_VERDICT} seeds)"
             versus_flat = above_flat = "—"
             if method != "flat":
                 if ready and flat_ready:
-                    versus_flat = stats.fmt(*stats.improvement_probability(scores, flat_scores))
-                    above_flat = stats.verdict(">", interval[1:], stats.iqm_interval(flat_scores)[1:]) + marked
+                    versus_flat = stats.fmt(*stats.improvement_probability(scores, flat_scores, task, method, "flat",
+                                                                           "final"))
+                    above_flat = stats.verdict(">", interval[1:], flat_interval[1:]) + marked
                 else:
                     above_flat = "pending"
             above_chance = stats.verdict(">", interval[1:], (chance, chance)) + marked if ready else "pending"
@@ -153,15 +155,17 @@ def aggregate(equivalences: str = stats.EQUIVALENCES, over: list[str] | None = N
     runs = scores["flat"].shape[0]
     lines = [f"Over {len(tasks)} tasks ({names}), {runs} runs per task and method, its first {runs} seeds "
              f"(rliable's aggregate takes as many runs on every task; bootstrap: {stats.REPS} resamples, "
-             f"seed {stats.SEED}):", "",
+             "each seeded by its comparison):", "",
              "| method | IQM across tasks [95% CI] | P(X > flat) over tasks [95% CI] |", "|---|---|---|"]
-    point, interval = stats.bootstrap(scores, lambda s: np.array([metrics.aggregate_iqm(s)]))
+    point, interval = stats.bootstrap(scores, lambda s: np.array([metrics.aggregate_iqm(s)]), "aggregate", *tasks)
     for method in METHODS:
         improvement = "—"
         if method != "flat":
-            p, p_interval = stats.bootstrap({"x": [scores[method], scores["flat"]]},
-                                            lambda x, y: np.array([metrics.probability_of_improvement(x, y)]))
-            improvement = stats.fmt(p["x"][0], p_interval["x"][0, 0], p_interval["x"][1, 0])
+            p, p_interval = stats.bootstrap({f"{method} > flat": [scores[method], scores["flat"]]},
+                                            lambda x, y: np.array([metrics.probability_of_improvement(x, y)]),
+                                            "aggregate", *tasks)
+            p, p_interval = p[f"{method} > flat"], p_interval[f"{method} > flat"]
+            improvement = stats.fmt(p[0], p_interval[0, 0], p_interval[1, 0])
         lines.append(f"| {stats.label(method)} | {stats.fmt(point[method][0], interval[method][0, 0], interval[method][1, 0])} "
                      f"| {improvement} |")
     return lines, scores
@@ -186,7 +190,7 @@ def plot_curves(out: str | None = None, equivalences: str = stats.EQUIVALENCES) 
             except stats.DifferentCode as refusal:
                 print(f"fig3.py: {task} {method}: {refusal}", file=sys.stderr)
                 continue
-            iqm, low, high = stats.iqm_curve(np.stack([run["success_rate"][:length] for run in runs]))
+            iqm, low, high = stats.iqm_curve(np.stack([run["success_rate"][:length] for run in runs]), task, method)
             steps = runs[0]["env_steps"][:length]
             minutes = np.mean([run["wall_seconds"][:length] for run in runs], axis=0) / 60
             for axis, x in [(by_steps, steps), (by_minutes, minutes)]:
@@ -231,7 +235,7 @@ def plot_aggregate(scores: dict[str, np.ndarray], out: str | None = None) -> str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     taus = np.linspace(0.0, 1.0, 101)
-    with stats.seeded_resampling():
+    with stats.seeded_resampling("performance profile"):
         profiles, bands = rly.create_performance_profile(scores, taus, reps=stats.REPS)
     figure, axis = plt.subplots(figsize=(5.5, 4))
     for method in METHODS:
@@ -282,12 +286,12 @@ def pilots() -> list[str]:
 
 
 def job_line(task: str, method: str, seed: int, epochs: int) -> str:
-    """A line of results/jobs_fig3.txt, as the pilots' lines are written."""
+    """A line of results/fig3/jobs.txt (its log relative to results/fig3/), as the pilots' lines are written."""
     env = TASKS[task][0]
     agent = ("--agent flat --worker small" if method == "flat" else
              f"--agent hier --worker small --reg {method.removeprefix('hier_reg')}")
     acting = "" if method == "flat" else " --flat-acting-every 1"
-    return (f"{task}/{method}/seed{seed}.csv --env {env} {agent} --epochs {epochs} --eval-episodes 100"
+    return (f"{task.removeprefix('fig3/')}/{method}/seed{seed}.csv --env {env} {agent} --epochs {epochs} --eval-episodes 100"
             f"{acting} --seed {seed} --precision bf16")
 
 
@@ -295,8 +299,8 @@ def follow_up_jobs(seeds: int = 3) -> list[str]:
     """The jobs-file lines of the seeds that follow the pilots: flat, hier λ=0 and hier λ=1 on seeds
     0..seeds-1 to e + EPOCHS_PAST epochs, for each pilot whose hierarchy left chance at e. The pilots'
     own two jobs (seed 0 of flat and λ=1) are not repeated when they already run that long, and are
-    given the new length (they resume) when they do not. λ=0 on PickAndPlace and Slide comes last, as
-    the issue orders."""
+    given the new length (they resume) when they do not. λ=0 on PickAndPlace and Slide comes last (the
+    campaign ran them last)."""
     first, last = [], []
     for task in PILOTS:
         runs = task_logs(task, cut=False)
@@ -313,7 +317,8 @@ def follow_up_jobs(seeds: int = 3) -> list[str]:
             lines[method].pop(0)
             pilot = jobs.results_jobs().get(os.path.realpath(os.path.join(RESULTS, task, method, "seed0.csv")))
             if pilot is None or (pilot.epochs or 0) < epochs:
-                first.append(f"# {task}/{method}/seed0.csv: give it --epochs {epochs} (it resumes from its checkpoint)")
+                first.append(f"# {task.removeprefix('fig3/')}/{method}/seed0.csv: give it --epochs {epochs} "
+                             "(it resumes from its checkpoint)")
         block = [f"# {task}: its pilot's hierarchy left chance at epoch {left}, so {epochs} epochs"]
         block += [line for pair in zip(lines["flat"], lines["hier_reg1"]) for line in pair]
         (last if task in ("fig3/pickandplace", "fig3/slide") else block).extend(lines["hier_reg0"])
@@ -341,9 +346,9 @@ def main(argv: list[str] | None = None) -> int:
     print("\n".join(lines) + "\n")
     print("## The pilots\n")
     print("\n".join(pilots()) + "\n")
-    print(f"wrote {os.path.relpath(plot_curves(), stats.RESULTS)}")
+    print(f"wrote {os.path.relpath(plot_curves(), os.path.dirname(stats.RESULTS))}")
     if scores:
-        print(f"wrote {os.path.relpath(plot_aggregate(scores), stats.RESULTS)}")
+        print(f"wrote {os.path.relpath(plot_aggregate(scores), os.path.dirname(stats.RESULTS))}")
     return 0
 
 

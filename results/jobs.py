@@ -1,7 +1,10 @@
-"""Jobs files: the one reader of results/jobs*.txt, for the runner (run.py) and the tables (stats.py).
+"""Jobs files: the one reader of the jobs.txt beside each experiment's logs (results/fig3/jobs.txt,
+results/studies/*/.../jobs.txt), for the runner (run.py) and the tables (stats.py).
 
 Each line of a jobs file is "<log> <mhrl.py flags>", the log's path relative to the jobs file's
-folder; `#` starts a comment. A job is finished when its log has every epoch it asks for (--epochs),
+folder; `#` starts a comment. A job's name, which names its checkpoint and output in the runs folder,
+is the jobs file's folder and the log's path, '-' for '/': fig3/jobs.txt's fetchpush/flat/seed0.csv
+is fig3-fetchpush-flat-seed0. A job is finished when its log has every epoch it asks for (--epochs),
 or, for a job with --minutes M, M minutes of training in its wall_seconds column. The tables score
 finished logs only: while a study runs, the runner keeps each unfinished log up to date beside the
 finished ones. A log that no jobs file names (a run made by hand) counts as finished.
@@ -23,10 +26,11 @@ RESULTS = os.path.dirname(os.path.abspath(__file__))
 class Job:
     log: str           # as written in the jobs file, relative to its folder
     flags: list[str]   # mhrl.py flags, without --log/--save/--threads (the runner adds them)
+    experiment: str = ""  # the name of the jobs file's folder
 
     @property
     def name(self) -> str:  # file name stem of its checkpoint and output in the runs folder
-        return os.path.splitext(self.log)[0].replace("/", "-")
+        return "-".join(filter(None, [self.experiment, os.path.splitext(self.log)[0].replace("/", "-")]))
 
     @property
     def epochs(self) -> int | None:
@@ -38,11 +42,12 @@ class Job:
 
 
 def read_jobs(path: str) -> list[Job]:
+    experiment = os.path.basename(os.path.dirname(os.path.abspath(path)))
     jobs = []
     for line in open(path):
         words = shlex.split(line, comments=True)
         if words:
-            jobs.append(Job(words[0], words[1:]))
+            jobs.append(Job(words[0], words[1:], experiment))
     names = [job.name for job in jobs]
     duplicate = next((n for n in names if names.count(n) > 1), None)
     if duplicate:
@@ -76,12 +81,16 @@ def finished(job: Job, log_text: str | None) -> bool:
     return job.epochs is not None and log_rows(log_text) >= job.epochs
 
 
+def jobs_files(root: str | None = None) -> list[str]:
+    """Every jobs.txt under results/ (or root), in path order."""
+    return sorted(glob.glob(os.path.join(root or RESULTS, "**", "jobs.txt"), recursive=True))
+
+
 @functools.cache
 def results_jobs() -> dict[str, Job]:
-    """Every job of results/jobs*.txt, by the real path of its log (experiments 3-5 link some method
-    folders to the runs of experiments 1-2, so a log may be reached by more than one path)."""
-    return {os.path.realpath(os.path.join(RESULTS, job.log)): job
-            for path in sorted(glob.glob(os.path.join(RESULTS, "jobs*.txt"))) for job in read_jobs(path)}
+    """Every job of the jobs files under results/, by the real path of its log."""
+    return {os.path.realpath(os.path.join(os.path.dirname(path), job.log)): job
+            for path in jobs_files() for job in read_jobs(path)}
 
 
 def finished_log(log: str) -> bool:

@@ -1,16 +1,16 @@
 """The runs behind results/, on Ray: one `python mhrl.py ... --threads 1` per CPU.
 
     pip install -r results/requirements.txt
-    python results/run.py results/jobs.txt                       # a local Ray instance, one run per CPU
-    python results/run.py results/jobs.txt --address HOST:6379   # an existing Ray cluster (or RAY_ADDRESS=...)
-    python results/run.py results/jobs.txt --commit              # also git-commit each log as it finishes
-    python results/run.py results/jobs.txt --status              # what is finished, what resumes, what remains
-    python results/run.py results/jobs.txt --only 'fig3/egg*' --at-once 1   # some of the jobs, one at a time
+    python results/run.py results/fig3/jobs.txt                       # a local Ray instance, one run per CPU
+    python results/run.py results/fig3/jobs.txt --address HOST:6379   # an existing Ray cluster (or RAY_ADDRESS=...)
+    python results/run.py results/fig3/jobs.txt --commit              # also git-commit each log as it finishes
+    python results/run.py results/fig3/jobs.txt --status              # what is finished, what resumes, what remains
+    python results/run.py results/fig3/jobs.txt --only 'egg*' --at-once 1   # some of the jobs, one at a time
 
 Each line of a jobs file is "<log> <mhrl.py flags>", the log's path relative to the jobs file's
-folder (results/ for the jobs files here); `#` starts a comment. Each job is a Ray task that needs
-one CPU and runs mhrl.py in a subprocess with `--threads 1`, its checkpoint, its log as it is being
-written and its output (`NAME.out`) in the runs folder, by default ~/mhrl-runs/<jobs file name>/
+folder (results/jobs.py); `#` starts a comment. Each job is a Ray task that needs one CPU and runs
+mhrl.py in a subprocess with `--threads 1`, its checkpoint, its log as it is being written and its
+output (`NAME.out`) in the runs folder, by default ~/mhrl-runs/<the jobs file's folder name>/
 (outside the work tree: a checkpoint holds the replay buffer). As each epoch ends the task sends the
 log back and the runner writes it to its place beside the jobs file, so a cluster needs no shared
 folder for the logs; to resume a job on another node than the one that saved its checkpoint, give
@@ -18,19 +18,18 @@ folder for the logs; to resume a job on another node than the one that saved its
 
 A job whose log already has its --epochs rows (or, for a job with --minutes M, M minutes of
 training in its wall_seconds column; each resume gets what is left) is finished and is not run
-again; a job whose
-checkpoint exists resumes from it (the same numbers as an uninterrupted run), so the runner can be
-started again after an interruption, or with more --epochs in the jobs file. A job that fails is
-reported with the last lines of its output and tried once more (again resuming if it saved a
-checkpoint). Every job runs the copy of mhrl.py taken when the runner started, so mhrl.py can be
-edited while a batch runs.
+again; a job whose checkpoint exists resumes from it (the same numbers as an uninterrupted run), so
+the runner can be started again after an interruption, or with more --epochs in the jobs file. A
+job that fails is reported with the last lines of its output and tried once more (again resuming
+if it saved a checkpoint). Every job runs the copy of mhrl.py taken when the runner started, so
+mhrl.py can be edited while a batch runs.
 
 Jobs start in the jobs file's order, as many at a time as the cluster has CPUs, or fewer with
---at-once (a hierarchical run keeps its two env shards busy besides its own process, so on two
-cores it runs faster alone than beside another run). --only GLOB keeps the jobs whose log path
-matches (fnmatch; repeatable). A job that another runner is running now fails at once rather than
-run twice: mhrl.py locks its checkpoint and its log. (A run logs an epoch only after saving its
-checkpoint, so a log with no checkpoint beside it, which a task removes, is never a live run's.)
+--at-once (a run whose envs step in processes of their own, --vector async, keeps more than its
+one CPU busy). --only GLOB keeps the jobs whose log path matches (fnmatch; repeatable). A job that
+another runner is running now fails at once rather than run twice: mhrl.py locks its checkpoint
+and its log. (A run logs an epoch only after saving its checkpoint, so a log with no checkpoint
+beside it, which a task removes, is never a live run's.)
 """
 from __future__ import annotations
 
@@ -71,6 +70,12 @@ def mhrl_command(python: str, snapshot: str, job: Job, log: str, checkpoint: str
         return [python, snapshot, "--resume", checkpoint, "--log", log, "--threads", "1", *epochs, *left]
     # A fresh start: its log and checkpoint paths must be free (the task removes a stale log first).
     return [python, snapshot, *job.flags, "--log", log, "--save", checkpoint, "--threads", "1"]
+
+
+def default_runs_dir(jobs_file: str) -> str:
+    """~/mhrl-runs/<the jobs file's folder name>: results/fig3/jobs.txt's checkpoints go to ~/mhrl-runs/fig3/."""
+    folder = os.path.basename(os.path.dirname(os.path.abspath(jobs_file)))
+    return os.path.join(os.path.expanduser("~"), "mhrl-runs", folder)
 
 
 def write_atomically(path: str, text: str) -> None:
@@ -247,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="Ray cluster to run on (host:port, ray://host:port, 'local' for a new local instance); "
                              "default: $RAY_ADDRESS, else a local instance")
     parser.add_argument("--runs-dir", default=None,
-                        help="checkpoints, outputs and the mhrl.py snapshot [~/mhrl-runs/<jobs file name>]")
+                        help="checkpoints, outputs and the mhrl.py snapshot [~/mhrl-runs/<the jobs file's folder name>]")
     parser.add_argument("--commit", action="store_true", help="git-commit each log as soon as its job succeeds")
     parser.add_argument("--retries", type=int, default=1, help="further tries of a failed job [1]")
     parser.add_argument("--dashboard", action="store_true",
@@ -255,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--status", action="store_true",
                         help="list each job as finished, resumable or not started, and stop (no Ray, nothing run)")
     parser.add_argument("--only", action="append", metavar="GLOB",
-                        help="only the jobs whose log path matches GLOB (fnmatch, e.g. 'fig3/slide/*'; repeatable)")
+                        help="only the jobs whose log path matches GLOB (fnmatch, e.g. 'slide/*'; repeatable)")
     parser.add_argument("--at-once", type=int, default=None, metavar="N",
                         help="at most N runs at a time [one per CPU of the cluster]")
     args = parser.parse_args(argv)
@@ -268,8 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         if not jobs:
             parser.error(f"--only {' '.join(args.only)}: no job of {args.jobs} matches")
     logs_dir = os.path.dirname(os.path.abspath(args.jobs))
-    runs_dir = os.path.abspath(os.path.expanduser(
-        args.runs_dir or os.path.join("~", "mhrl-runs", os.path.splitext(os.path.basename(args.jobs))[0])))
+    runs_dir = os.path.abspath(os.path.expanduser(args.runs_dir or default_runs_dir(args.jobs)))
     with open(os.path.join(ROOT, "mhrl.py")) as file:
         source = file.read()  # the snapshot: every job of this batch runs this text
 
@@ -339,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
                     rows = status.rows[job.name]
                     status.say(f"done: {job.log} ({rows} epoch{'s' * (rows != 1)} in its log)")
                     if args.commit:
-                        trouble = commit(log_path[job.name], f"results: {job.log} (exit 0)")
+                        trouble = commit(log_path[job.name], f"results: {os.path.relpath(log_path[job.name], ROOT)} (exit 0)")
                         if trouble:
                             status.say(f"  not committed: {trouble}")
                     continue

@@ -1,8 +1,14 @@
-"""Before/after figures for the speed notes: mhrl's update against a plain one computing the same maths,
-and mhrl's update in fp32 against the same update with bf16 matrix products (--precision bf16).
+"""Speed figures: mhrl's update against a plain one computing the same maths, mhrl's update in fp32
+against the same update with bf16 matrix products (--precision bf16), and whole epochs.
 
     python results/speed.py [--threads 2] [--repeats 20]
     python results/speed.py --threads 1 --profile bf16     # torch.profiler's table of five bf16 updates
+    python results/speed.py --epoch FetchPush-v4 [--threads 2] [-- MHRL FLAGS]
+
+--epoch times one epoch of each comma-separated env at mhrl's settings (the authors' by default; the
+flags after -- are mhrl.py's, and a --preset's schedule is each env family's): the collect / update /
+eval split, env steps/s, updates/s, GFLOP per update and GFLOPS; with --precision auto, each env in
+fp32 and, where the CPU has bf16 products in hardware, in bf16 too.
 
 The plain update follows Algorithm 1 literally: each Q in its own critic call, e2(s, g) recomputed
 by the decoder, worker and planner steps, weight gradients for every parameter (only the
@@ -16,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import os
 import signal
 import sys
@@ -89,12 +96,67 @@ def timed(run) -> float:
     return time.perf_counter() - tick
 
 
+def bf16_engine() -> str:
+    """What runs a bf16 product here: Intel's matrix engine, AVX-512's bf16 dot products, or emulation."""
+    return "AMX" if mhrl.cpu_has_amx_bf16() else "AVX512-BF16" if mhrl.cpu_has_bf16_products() else "emulated"
+
+
+def count_update_flops(trainer: "mhrl.Trainer") -> float:
+    """Matrix-multiply FLOPs (forward and backward) of one update, counted by torch on a copy of the
+    agent, so that the run being measured is not changed by the count."""
+    agent, rng, s, buffer = copy.deepcopy(trainer.agent), np.random.default_rng(0), trainer.s, trainer.buffer
+    batch = mhrl.sample_her_transitions(buffer.data, buffer.size, s.batch_size, rng, s.relabel_prob, trainer.reward_fn)
+    triplets = mhrl.sample_triplets(buffer.data, buffer.size, s.batch_size, rng) if s.lam > 0 else None
+    with FlopCounterMode(display=False) as counter:
+        agent.update(batch, triplets)
+    return counter.get_total_flops()
+
+
+def epoch_benchmark(env_ids: list[str], mhrl_args: list[str], threads: int) -> None:
+    """One epoch per env and precision, each timed by the log row it makes."""
+    settings, given = mhrl.parse_args([*mhrl_args, "--threads", str(threads)])
+    auto = settings.precision == "auto"
+    precisions = (["fp32", "bf16"] if mhrl.cpu_has_bf16_products() else ["fp32"]) if auto else [settings.precision]
+    runs = [mhrl.apply_preset(dataclasses.replace(settings, env=env_id, epochs=1, precision=precision), given)
+            for env_id in env_ids for precision in precisions]  # every env's settings checked before any epoch
+    for s in runs:
+        mhrl.check_settings(s)
+    torch.set_num_threads(threads)
+    print(f"one epoch each: --agent {settings.agent} --worker {settings.worker} --hops {settings.hops} "
+          f"--reg {settings.lam:g} --vector {settings.vector}, {settings.preset} preset, {threads} torch threads; "
+          f"bf16 products: {bf16_engine()}")
+    print(f"{'env':34s} {'prec':>5s} {'epoch s':>7s} {'collect':>7s} {'update':>7s} {'eval':>6s} {'steps/s':>8s} "
+          f"{'upd/s':>7s} {'ms/upd':>7s} {'GFLOP/u':>7s} {'GFLOPS':>7s}  schedule", flush=True)
+    for s in runs:
+        trainer = mhrl.Trainer(s)
+        try:
+            row = trainer.train()[-1]
+            gflop = count_update_flops(trainer) / 1e9
+        finally:
+            trainer.close()
+        print(f"{s.env:34s} {s.precision:>5s} {row['epoch_seconds']:7.1f} {row['collect_seconds']:7.1f} "
+              f"{row['update_seconds']:7.1f} {row['eval_seconds']:6.1f} {row['env_steps'] / row['collect_seconds']:8.0f} "
+              f"{row['updates'] / row['update_seconds']:7.2f} {1000 * row['update_seconds'] / row['updates']:7.1f} "
+              f"{gflop:7.2f} {gflop * row['updates'] / row['update_seconds']:7.1f}  {s.cycles} cycles x "
+              f"{s.episodes} episodes x {s.updates} updates of {s.batch_size}, {s.eval_episodes} eval episodes",
+              flush=True)
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(usage="%(prog)s [--threads N] [--repeats N] [--profile P] "
+                                     "[--epoch ENV[,ENV...] [-- MHRL FLAGS]]")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--profile", choices=["fp32", "bf16"], help="print torch.profiler's table of 5 updates and stop")
-    args = parser.parse_args()
+    parser.add_argument("--epoch", metavar="ENVS", help="comma-separated env ids: time one epoch of each")
+    argv = sys.argv[1:]
+    mhrl_args = argv[argv.index("--") + 1:] if "--" in argv else []
+    args = parser.parse_args(argv[:argv.index("--")] if "--" in argv else argv)
+    if args.epoch:
+        try:
+            return epoch_benchmark([e.strip() for e in args.epoch.split(",")], mhrl_args, args.threads)
+        except mhrl.UsageError as error:
+            raise SystemExit(f"speed.py: error: {error}")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     settings = mhrl.Settings()  # the authors' settings: hier, small worker, 2 hops, lambda 1, batch 1024
@@ -142,8 +204,7 @@ def main() -> None:
           ["planner_loss", "worker_loss"]) + ", --precision bf16 " + " / ".join(f"{float(losses_bf16[k]):.4f}" for k in
           ["planner_loss", "worker_loss"]) + ", torch.autocast over the whole update " + " / ".join(
           f"{float(losses_autocast[k]):.4f}" for k in ["planner_loss", "worker_loss"]))
-    if not mhrl.cpu_has_amx_bf16():
-        print("note: this CPU has no AMX-BF16; bf16 products are emulated and slow here")
+    print(f"bf16 products on this CPU: {bf16_engine()}")
 
     if args.profile:  # where an update's time goes, by operator
         from torch.profiler import profile
@@ -173,7 +234,7 @@ def main() -> None:
             seconds[label].append(time.perf_counter() - tick)
     # The share of the machine that an update reaches: against a large plain product of its own dtype.
     peak = {"fp32": gemm_gflops(torch.float32)}
-    if mhrl.cpu_has_amx_bf16():  # without AMX, bf16 products are emulated: no peak worth comparing with
+    if mhrl.cpu_has_bf16_products():  # emulated bf16 products have no peak worth comparing with
         peak["bf16"] = gemm_gflops(torch.bfloat16)
     print(f"plain 4096 x 4096 matrix product, {args.threads} torch threads: "
           + ", ".join(f"{dtype} {rate:.0f} GFLOPS" for dtype, rate in peak.items()))

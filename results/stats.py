@@ -1,15 +1,17 @@
-"""The numbers of results/README.md, from the committed CSV logs, with rliable (Agarwal et al., 2021).
+"""The statistics of results/README.md, from the committed CSV logs, with rliable (Agarwal et al., 2021).
 
-    python results/stats.py                  # every table, per-seed detail and verdict of results/README.md
+    python results/stats.py                  # per Fig. 3 task: per-seed detail, the planner; the claims table
     python results/stats.py --last-epochs 1  # the same with each run's final evaluation alone
 
 Score of a run: its mean success rate over its last LAST_EPOCHS evaluations (the last epochs every
 seed of the method reached). Aggregate over seeds: the interquartile mean (rliable's
 `aggregate_iqm`), with a 95% stratified-bootstrap interval over seeds (rliable's
 `get_interval_estimates`, percentile method); and, for a pair of methods, the probability of
-improvement P(X > Y) with its own 95% interval (`probability_of_improvement`).
+improvement P(X > Y) with its own 95% interval (`probability_of_improvement`). Each bootstrap is
+seeded by what it is of (the task, the methods, the score: `comparison_seed`), so one comparison has
+one interval in every script and whatever was computed before it.
 
-Verdicts: the rule stated in results/README.md ("The verdict rule"), implemented by `verdict`.
+Verdicts: the rule stated in results/README.md ("How to read a verdict"), implemented by `verdict`.
 
 Provenance (results/README.md, "Provenance"): every comparison, and every aggregate over runs, takes
 runs of one code only, by `code_class`: their logs' code_sha256 values must be one hash or hashes that
@@ -24,6 +26,7 @@ import contextlib
 import csv
 import dataclasses
 import glob
+import hashlib
 import os
 import re
 import signal
@@ -39,13 +42,11 @@ from jobs import Job, finished_log, results_jobs  # results/jobs.py
 RESULTS = os.path.dirname(os.path.abspath(__file__))
 LAST_EPOCHS = 3     # 3 evaluations of 20 episodes each: 60 episodes per run instead of 20
 REPS = 2000         # bootstrap resamples; with 3 seeds the 95% interval of the IQM is [worst, best] seed anyway
-SEED = 0            # of the bootstrap resampling, so that every number here is reproducible
 TOLERANCE = 1e-9    # equal scores (means of multiples of 1/20) may differ in the last float bit
 SEEDS_FOR_A_VERDICT = 3  # finished seeds each side of a comparison needs; until then it is "pending"
 
-# Zero-action success rates over 200 episodes: FetchPush from shared/reference-implementation.md, the
-# others from `python results/chance.py FetchPickAndPlace-v4 FetchSlide-v4 HandManipulateEggRotate-v1
-# PointMaze_Medium_Diverse_GR-v3` (which also gives FetchPush's 0.055).
+# Zero-action success rates over 200 episodes: `python results/chance.py FetchPush-v4 FetchPickAndPlace-v4
+# FetchSlide-v4 HandManipulateEggRotate-v1 PointMaze_Medium_Diverse_GR-v3`.
 CHANCE = {"FetchPush-v4": 0.055, "FetchPickAndPlace-v4": 0.025, "FetchSlide-v4": 0.0,
           "HandManipulateEggRotate-v1": 0.0, "PointMaze_Medium_Diverse_GR-v3": 0.0}
 
@@ -53,27 +54,8 @@ CHANCE = {"FetchPush-v4": 0.055, "FetchPickAndPlace-v4": 0.025, "FetchSlide-v4":
 LABELS = {
     "flat": "Flat",
     "flat_capable": "Flat, capable worker",
-    "flat_mrn": "Flat, MRN critic",
-    "flat_concat": "Flat, concat critic",
     "hier_reg0": "Hierarchy (λ=0)",
     "hier_reg1": "Hierarchy + Reg. (λ=1)",
-    "hier_quadrants_reg0": "Hierarchy, 4 quadrant workers (λ=0)",
-    "hier_quadrants_reg1": "Hierarchy + Reg., 4 quadrant workers (λ=1)",
-    "hier_mrn_reg1": "Hierarchy + Reg., MRN critic",
-    "hier_concat_reg1": "Hierarchy + Reg., concat critic",
-    "hops1": "Hierarchy + Reg., N=1 hop",
-    "hops2": "Hierarchy + Reg., N=2 hops",
-    "hops4": "Hierarchy + Reg., N=4 hops",
-}
-TITLES = {
-    "exp1_pointmaze_small": "Exp. 1: PointMaze Medium, small worker (8 units)",
-    "exp1_pointmaze_laptop": "Exp. 1: PointMaze Medium, small worker (8 units), laptop preset, 100 evaluation episodes",
-    "exp1_fetchpush_small": "Exp. 1: FetchPush, small worker (8 units)",
-    "exp1_fetchpush_authors": "Exp. 1: FetchPush, small worker (8 units), the authors' schedule, 100 evaluation episodes",
-    "exp2_pointmaze_quadrants": "Exp. 2: PointMaze Medium, quadrant ensemble",
-    "exp3_pointmaze_concat": "Exp. 3: PointMaze Medium, capable worker, MRN vs concat critic",
-    "exp4_pointmaze_hops": "Exp. 4: PointMaze Medium, small worker, hops N",
-    "exp5_pointmaze_capable": "Exp. 5: PointMaze Medium, capable worker",
 }
 
 
@@ -115,9 +97,7 @@ def method_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
 
 def experiment_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
     """method_logs with every run cut to the epochs that every run of the experiment reached, so that
-    all methods are scored at the same env steps. (Only exp1_pointmaze_laptop has runs of different
-    lengths so far: its flat and hier lambda=1 runs trained for 30 minutes of wall clock, and flat, with
-    cheaper updates, made about three times the epochs.)"""
+    all methods are scored at the same env steps (a Fig. 3 pilot ran longer than the seeds after it)."""
     logs = method_logs(folder)
     if not logs:
         return {}
@@ -196,12 +176,10 @@ def label(method: str) -> str:
 
 
 def experiment_jobs(folder: str) -> dict[str, Job]:
-    """The jobs (of results/jobs*.txt) whose logs make up an experiment, by log path: those that
-    write into its method folders, some of which link to another experiment's."""
+    """The jobs (of the jobs files under results/) whose logs make up an experiment, by log path: those
+    that write into its method folders, <folder>/<method>/seed<k>.csv."""
     folder = os.path.realpath(folder)
-    linked = {os.path.realpath(d) for d in glob.glob(os.path.join(folder, "*")) if os.path.islink(d)}
-    return {log: job for log, job in results_jobs().items()
-            if os.path.dirname(os.path.dirname(log)) == folder or os.path.dirname(log) in linked}
+    return {log: job for log, job in results_jobs().items() if os.path.dirname(os.path.dirname(log)) == folder}
 
 
 def progress(folder: str) -> tuple[int, int]:
@@ -237,58 +215,68 @@ def final_scores(runs: list[dict[str, np.ndarray]], column: str = "success_rate"
     return np.array([w[np.isfinite(w)].mean() if np.isfinite(w).any() else np.nan for w in window])
 
 
-def early_scores(runs: list[dict[str, np.ndarray]]) -> np.ndarray:
-    """Per run: mean success over the first half of the epochs (only for claims about early learning)."""
-    half = common_length(runs) // 2
-    return np.array([run["success_rate"][:half].mean() for run in runs])
-
-
 def planner_excess(runs: list[dict[str, np.ndarray]]) -> np.ndarray:
     """Per run: worker_loss - planner_loss (about J - Q of the direct path, Eq. 9) over the last epochs."""
     return final_scores(runs, "worker_loss") - final_scores(runs, "planner_loss")
 
 
-SCORES = {"final": final_scores, "early": early_scores, "excess": planner_excess}
+SCORES = {"final": final_scores}
+
+
+def comparison_seed(*names: str) -> int:
+    """The seed of the bootstrap of one comparison or aggregate, from the names of what it is of (e.g.
+    "fig3/fetchpush", "hier_reg0", "flat", "final"): the first 4 bytes of their sha256, not Python's
+    hash(), which is salted per process. The same names give the same seed in every script and run."""
+    return int.from_bytes(hashlib.sha256("\x1f".join(names).encode()).digest()[:4], "little")
 
 
 @contextlib.contextmanager
-def seeded_resampling():
+def seeded_resampling(*names: str):
     """rliable's bootstraps draw their indices from numpy's global generator (np.random.choice) and
-    ignore a random_state: the generator is seeded with SEED for the block and restored after it, so
-    that an interval depends on its scores only, not on the intervals computed before it."""
+    ignore a random_state: the generator is seeded with comparison_seed(*names) for the block and
+    restored after it, so that an interval depends on its scores and names only, not on the
+    intervals computed before it."""
     outside = np.random.get_state()
-    np.random.seed(SEED)
+    np.random.seed(comparison_seed(*names))
     try:
         yield
     finally:
         np.random.set_state(outside)
 
 
-def bootstrap(score_dict: dict, func):
-    """rliable's get_interval_estimates (95%, percentile method) with REPS resamples, seeded."""
-    with seeded_resampling():
-        return rly.get_interval_estimates(score_dict, func, reps=REPS)
+def bootstrap(score_dict: dict, func, *names: str) -> tuple[dict, dict]:
+    """rliable's get_interval_estimates (95%, percentile method) with REPS resamples, each key of
+    score_dict resampled alone under the seed of (*names, key): a key's interval does not depend on
+    the other keys, nor on their order."""
+    points, intervals = {}, {}
+    for key, scores in score_dict.items():
+        with seeded_resampling(*names, key):
+            point, interval = rly.get_interval_estimates({key: scores}, func, reps=REPS)
+        points[key], intervals[key] = point[key], interval[key]
+    return points, intervals
 
 
-def iqm_interval(scores: np.ndarray) -> tuple[float, float, float]:
-    """IQM over runs of one score per run, and its 95% stratified-bootstrap interval: (iqm, low, high)."""
-    point, interval = bootstrap({"x": scores.reshape(-1, 1)},  # (runs, 1 task)
-                                lambda s: np.array([metrics.aggregate_iqm(s)]))
-    return float(point["x"][0]), float(interval["x"][0, 0]), float(interval["x"][1, 0])
+def iqm_interval(scores: np.ndarray, *names: str) -> tuple[float, float, float]:
+    """IQM over runs of one score per run, and its 95% stratified-bootstrap interval: (iqm, low, high).
+    names: what the scores are of (experiment, method, score), which seed the bootstrap."""
+    point, interval = bootstrap({"iqm": scores.reshape(-1, 1)},  # (runs, 1 task)
+                                lambda s: np.array([metrics.aggregate_iqm(s)]), *names)
+    return float(point["iqm"][0]), float(interval["iqm"][0, 0]), float(interval["iqm"][1, 0])
 
 
-def iqm_curve(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def iqm_curve(curves: np.ndarray, *names: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-epoch IQM over runs of curves (runs, epochs) and its 95% bootstrap band: (iqm, low, high)."""
     def iqm_per_epoch(s):  # s: (runs, 1 task, epochs); the same trimmed mean as aggregate_iqm, per epoch
         return scipy.stats.trim_mean(s.reshape(-1, s.shape[-1]), proportiontocut=0.25, axis=0)
-    point, interval = bootstrap({"x": curves[:, None, :]}, iqm_per_epoch)
-    return point["x"], interval["x"][0], interval["x"][1]
+    point, interval = bootstrap({"curve": curves[:, None, :]}, iqm_per_epoch, *names)
+    return point["curve"], interval["curve"][0], interval["curve"][1]
 
 
-def improvement_probability(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
-    """P(X > Y) of rliable (Mann-Whitney over runs, ties count half) and its 95% interval: (p, low, high)."""
+def improvement_probability(x: np.ndarray, y: np.ndarray, *names: str) -> tuple[float, float, float]:
+    """P(X > Y) of rliable (Mann-Whitney over runs, ties count half) and its 95% interval: (p, low, high).
+    names: what X and Y are (experiment, method X, method Y, score), which seed the bootstrap."""
     point, interval = bootstrap({"x>y": [x.reshape(-1, 1), y.reshape(-1, 1)]},
-                                lambda a, b: np.array([metrics.probability_of_improvement(a, b)]))
+                                lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), *names)
     return float(point["x>y"][0]), float(interval["x>y"][0, 0]), float(interval["x>y"][1, 0])
 
 
@@ -318,45 +306,17 @@ class Claim:
     comparisons: list[Comparison]
 
 
-# Every folder of experiment 1 but the two that the campaign on main (results/fig3.py) supersedes with
-# the same schedule and at least three seeds of every method: exp1_fetchpush_authors (by fig3/fetchpush)
-# and exp1_pointmaze_laptop (by fig3/pointmaze). A comparison whose methods have fewer than three
-# finished seeds is pending.
-EXP1 = ["exp1_pointmaze_small", "exp1_fetchpush_small", "fig3/fetchpush", "fig3/pointmaze",
-        "fig3/pickandplace", "fig3/slide", "fig3/eggrotate"]
+# Figure 3's five tasks, in the paper's order (results/fig3.py's TASKS): the runs of results/fig3/jobs.txt.
+# A comparison whose methods have fewer than three finished seeds is pending.
+FIG3 = ["fig3/pickandplace", "fig3/slide", "fig3/fetchpush", "fig3/eggrotate", "fig3/pointmaze"]
 CLAIMS = [
     Claim("With a resource-constrained worker, the flat baseline consistently underperforms both "
           "hierarchical variants (Sec. 5.3.1, Fig. 3)",
-          [Comparison(e, h, ">", "flat") for e in EXP1
-           for h in ["hier_reg0", "hier_reg1"]]),
+          [Comparison(e, h, ">", "flat") for e in FIG3 for h in ["hier_reg0", "hier_reg1"]]),
     Claim("... and the hierarchical variants learn effectively (Sec. 5.3.1): above chance",
-          [Comparison(e, h, ">", "chance") for e in EXP1
-           for h in ["hier_reg0", "hier_reg1"]]),
+          [Comparison(e, h, ">", "chance") for e in FIG3 for h in ["hier_reg0", "hier_reg1"]]),
     Claim("Trajectory regularisation tends to help the hierarchy, most noticeably on PointMaze (Sec. 5.3.1)",
-          [Comparison(e, "hier_reg1", ">", "hier_reg0") for e in EXP1]),
-    Claim("Four small quadrant workers without regularisation reach a final success comparable to one "
-          "capable flat worker (Sec. 5.4, Fig. 5)",
-          [Comparison("exp2_pointmaze_quadrants", "hier_quadrants_reg0", "=", "flat_capable")]),
-    Claim("With regularisation the quadrant ensemble learns fastest and reaches the highest success (Sec. 5.4)",
-          [Comparison("exp2_pointmaze_quadrants", "hier_quadrants_reg1", ">", y, score)
-           for score in ["early", "final"] for y in ["flat_capable", "hier_quadrants_reg0"]]),
-    Claim("With the concat critic of Eq. (10) the flat baseline still learns (App. F, Fig. 13)",
-          [Comparison("exp3_pointmaze_concat", "flat_concat", ">", "chance")]),
-    Claim("... less well than with MRN (App. F)",
-          [Comparison("exp3_pointmaze_concat", "flat_mrn", ">", "flat_concat")]),
-    Claim("... while the hierarchy with the concat critic collapses to near-zero success (App. F)",
-          [Comparison("exp3_pointmaze_concat", "hier_mrn_reg1", ">", "hier_concat_reg1")]),
-    Claim("Without MRN the planner exploits a critic with no triangle inequality: its J exceeds the direct Q "
-          "(App. F's explanation, Eq. 9)",
-          [Comparison("exp3_pointmaze_concat", "hier_concat_reg1", ">", "hier_mrn_reg1", "excess")]),
-    Claim("The number of hops makes no significant difference on PointMaze (App. A.3, Fig. 8)",
-          [Comparison("exp4_pointmaze_hops", n, "=", "hops2") for n in ["hops1", "hops4"]]),
-    Claim("With a capable worker the hierarchy stays competitive with the flat agent (Sec. 5.3.2, Fig. 4)",
-          [Comparison("exp5_pointmaze_capable", "hier_reg1", "=", "flat_capable")]),
-    Claim("On PointMaze with a capable worker the hierarchy improves faster early (Sec. 5.3.2)",
-          [Comparison("exp5_pointmaze_capable", "hier_reg1", ">", "flat_capable", "early")]),
-    Claim("... and Hierarchy + Regularisation does best (Sec. 5.3.2)",
-          [Comparison("exp5_pointmaze_capable", "hier_reg1", ">", "flat_capable")]),
+          [Comparison(e, "hier_reg1", ">", "hier_reg0") for e in FIG3]),
 ]
 
 
@@ -367,7 +327,7 @@ def side(experiment: str, method: str, score: str) -> tuple[str, np.ndarray | No
         level = CHANCE[env_of(folder)]
         return f"chance ({level:g})", None, (level, level, level)
     scores = SCORES[score](experiment_logs(folder)[method])
-    return label(method), scores, iqm_interval(scores)
+    return label(method), scores, iqm_interval(scores, experiment, method, score)
 
 
 def budget(experiment: str) -> str:
@@ -409,12 +369,18 @@ def claims_table(equivalences: str = EQUIVALENCES) -> list[str]:
                 continue
             _, x_scores, x = side(c.experiment, c.x, c.score)
             _, y_scores, y = side(c.experiment, c.y, c.score)
-            p = fmt(*improvement_probability(x_scores, y_scores)) if y_scores is not None else "—"
+            p = (fmt(*improvement_probability(x_scores, y_scores, c.experiment, c.x, c.y, c.score))
+                 if y_scores is not None else "—")
             lines.append(f"{row} {fmt(*x)} | {fmt(*y)} | {p} | **{verdict(c.relation, x[1:], y[1:])}**{marked} |")
     return with_note(lines)
 
 
 # --- Per-experiment tables and per-seed details --------------------------------------------------
+def experiment_name(folder: str) -> str:
+    """An experiment folder as its comparisons name it: its path under results/, e.g. 'fig3/fetchpush'."""
+    return os.path.relpath(os.path.realpath(folder), os.path.realpath(RESULTS)).replace(os.sep, "/")
+
+
 def experiment_table(folder: str, equivalences: str = EQUIVALENCES) -> list[str]:
     lines = [f"| method | seeds | env steps | updates | wall minutes per run | final success per seed "
              f"(last {LAST_EPOCHS} epochs) | IQM [95% CI] |", "|---|---|---|---|---|---|---|"]
@@ -423,7 +389,7 @@ def experiment_table(folder: str, equivalences: str = EQUIVALENCES) -> list[str]
         scores = final_scores(runs)
         minutes = np.mean([run["wall_seconds"][length - 1] for run in runs]) / 60
         try:
-            aggregate = interval_or_pending(scores) + mark(runs, equivalences)
+            aggregate = interval_or_pending(scores, experiment_name(folder), method, "final") + mark(runs, equivalences)
         except DifferentCode as refusal:
             aggregate = str(refusal)
         lines.append(f"| {label(method)} (`{method}`) | {len(runs)} | {int(runs[0]['env_steps'][length - 1]):,} | "
@@ -432,10 +398,10 @@ def experiment_table(folder: str, equivalences: str = EQUIVALENCES) -> list[str]
     return with_note(lines)
 
 
-def interval_or_pending(scores: np.ndarray) -> str:
+def interval_or_pending(scores: np.ndarray, *names: str) -> str:
     if len(scores) < SEEDS_FOR_A_VERDICT:
         return f"pending ({len(scores)} of {SEEDS_FOR_A_VERDICT} seeds)"
-    return fmt(*iqm_interval(scores))
+    return fmt(*iqm_interval(scores, *names))
 
 
 def experiment_details(folder: str) -> list[str]:
@@ -452,7 +418,7 @@ def experiment_details(folder: str) -> list[str]:
             excess = ", ".join(f"{e:+.3f}" for e in planner_excess(runs))
             planner = ", ".join(f"{v:.2f}" for v in final_scores(runs, "planner_loss"))
             text += f"; worker_loss − planner_loss over the last {LAST_EPOCHS} epochs {excess} (planner_loss {planner})"
-        if "precision" in runs[0]:  # logs since the matrix-engine issue; a run keeps one precision throughout
+        if "precision" in runs[0]:  # logs since --precision existed; a run keeps one precision throughout
             text += f"; precision {', '.join('/'.join(sorted(set(run['precision']))) for run in runs)}"
         if any("code_sha256" in run for run in runs):  # logs since the provenance column
             text += f"; code {', '.join('/'.join(sorted(run_code(run))) for run in runs)}"
@@ -476,11 +442,14 @@ def planner_table(folder: str, equivalences: str = EQUIVALENCES) -> list[str]:
         planned, flat_acting = final_scores(runs), final_scores(runs, "success_rate_flat_acting")
         per_seed = {c: ", ".join(f"{v:.3f}" for v in final_scores(runs, c))
                     for c in PLANNER_COLUMNS + ["action_penalty"]}
+        names = (experiment_name(folder), method, "final")
+        acting_names = (experiment_name(folder), method, "final, acting flat")
         try:
             marked = mark(runs, equivalences)
-            rule = (verdict(">", iqm_interval(planned)[1:], iqm_interval(flat_acting)[1:])
+            rule = (verdict(">", iqm_interval(planned, *names)[1:], iqm_interval(flat_acting, *acting_names)[1:])
                     if len(runs) >= SEEDS_FOR_A_VERDICT else "pending")
-            pooled = [interval_or_pending(planned), interval_or_pending(flat_acting), rule + marked]
+            pooled = [interval_or_pending(planned, *names), interval_or_pending(flat_acting, *acting_names),
+                      rule + marked]
         except DifferentCode as refusal:
             pooled = ["—", "—", str(refusal)]
         lowest_gap = ", ".join(f"{run['bound_gap'].min():.4f}" for run in runs)  # Eq. (9): never below 0
@@ -505,11 +474,9 @@ def main() -> None:
                         help="the file of hashes of code that computes the same numbers [results/equivalences.txt]")
     args = parser.parse_args()
     LAST_EPOCHS = args.last_epochs
-    for folder in sorted(glob.glob(os.path.join(RESULTS, "exp*_*"))):
-        if not os.path.isdir(folder):
-            continue
-        name = os.path.basename(folder)
-        print(f"## {TITLES.get(name, name)} ({name}, {env_of(folder)}, chance {CHANCE[env_of(folder)]:g})\n")
+    for experiment in FIG3:
+        folder = os.path.join(RESULTS, experiment)
+        print(f"## {experiment} ({env_of(folder)}, chance {CHANCE[env_of(folder)]:g})\n")
         done, planned = progress(folder)
         if done < planned:
             print(f"Still running: {done} of its {planned} runs have finished; only those are scored.\n")
@@ -521,7 +488,7 @@ def main() -> None:
         if planner:
             print(f"What the planner does (last {LAST_EPOCHS} scored epochs):\n")
             print("\n".join(planner) + "\n")
-    print(f"## The claims (bootstrap: {REPS} resamples, seed {SEED})\n")
+    print(f"## The claims (bootstrap: {REPS} resamples, each seeded by its comparison)\n")
     print("\n".join(claims_table(args.equivalences)))
 
 

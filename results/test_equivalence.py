@@ -17,3 +17,14 @@ def test_logs_are_the_same_numbers_whatever_their_wall_times_and_provenance_but_
     assert "critic_loss" in equivalence.first_difference(str(tmp_path / "old.csv"), str(tmp_path / "loss.csv"))
     mhrl.write_csv(str(tmp_path / "more.csv"), [{**row, "bound_gap": 0.1}])  # a column only one side has
     assert "bound_gap" in equivalence.first_difference(str(tmp_path / "old.csv"), str(tmp_path / "more.csv"))
+
+
+def test_a_settings_column_that_only_the_newer_log_has_is_not_a_difference_but_differing_values_are(tmp_path):
+    row = {"epoch": 1, "critic_loss": 0.25, "precision": "fp32"}
+    mhrl.write_csv(str(tmp_path / "old.csv"), [row])
+    mhrl.write_csv(str(tmp_path / "new.csv"), [{**row, "env": "FetchPush-v4", "hops": 2}])
+    assert equivalence.first_difference(str(tmp_path / "old.csv"), str(tmp_path / "new.csv")) is None
+    mhrl.write_csv(str(tmp_path / "other.csv"), [{**row, "env": "FetchSlide-v4", "hops": 2}])
+    assert "env" in equivalence.first_difference(str(tmp_path / "new.csv"), str(tmp_path / "other.csv"))
+    mhrl.write_csv(str(tmp_path / "bf16.csv"), [{**row, "precision": "bf16"}])
+    assert "precision" in equivalence.first_difference(str(tmp_path / "old.csv"), str(tmp_path / "bf16.csv"))

@@ -25,7 +25,7 @@ def logs(tmp_path, monkeypatch):
         monkeypatch.setattr(module, "RESULTS", str(tmp_path))
     monkeypatch.setattr(stats, "REPS", 100)
     monkeypatch.setattr(fig3, "FIGURE", str(tmp_path / "fig3.png"))
-    monkeypatch.setattr(fig3, "AGGREGATE_FIGURE", str(tmp_path / "fig3_aggregate.png"))
+    monkeypatch.setattr(fig3, "AGGREGATE_FIGURE", str(tmp_path / "aggregate.png"))
     jobs.results_jobs.cache_clear()
 
     def write(task: str, method: str, seed: int, success: float, code: str = A, precision: str = "bf16") -> None:
@@ -56,6 +56,35 @@ def test_the_table_gives_each_method_its_interval_and_verdicts_and_says_what_has
     assert reg1.endswith("| holds | holds |") and "1.000 [1.000, 1.000]" in reg1
     assert rows_of(lines, "FetchSlide") == ["| FetchSlide | — | — | 0 | — | — | not run yet | — | — | — |"]
     assert "| 3 | 0.600, 0.700, 0.650 | bf16 |" in reg1
+
+
+def test_one_comparison_has_one_interval_in_the_fig3_table_and_in_the_claims_table_whichever_runs_first(
+        logs, tmp_path, monkeypatch):
+    """The same task, methods and scores give the same IQM interval and P(X > flat) in both scripts, in
+    either order: each bootstrap is seeded by its comparison, not by what was resampled before it."""
+    write, _ = logs
+    five = {"flat": [0.127, 0.137, 0.077, 0.093, 0.123], "hier_reg0": [0.640, 0.607, 0.080, 0.837, 0.727],
+            "hier_reg1": [0.740, 0.960, 0.353, 0.767, 0.937]}  # FetchPush's final scores: 5 seeds, so that
+    for method, scores in five.items():                          # an interval depends on its resamples
+        for seed, success in enumerate(scores):
+            write("fig3/fetchpush", method, seed, success)
+    (fig3_folder := tmp_path / "fig3").mkdir(exist_ok=True)  # the claims table reads the env from the jobs
+    (fig3_folder / "jobs.txt").write_text("".join(fig3.job_line("fig3/fetchpush", m, k, 3) + "\n"
+                                                  for m in five for k in range(5)))
+    jobs.results_jobs.cache_clear()
+    monkeypatch.setattr(stats, "REPS", 300)
+    claim = next(c for c in stats.CLAIMS if "underperforms" in c.text)
+    monkeypatch.setattr(stats, "CLAIMS", [stats.Claim(claim.text, [x for x in claim.comparisons
+                                                                   if x.experiment == "fig3/fetchpush"])])
+    claims_first = stats.claims_table(stats.EQUIVALENCES)
+    table = fig3.table()
+    claims_last = stats.claims_table(stats.EQUIVALENCES)
+    assert claims_first == claims_last
+    flat, reg0, _ = rows_of(table, "FetchPush")
+    claim = next(line for line in claims_last if "(`fig3/fetchpush`): Hierarchy (λ=0) > Flat" in line)
+    x, y, p = claim.split(" | ")[2:5]
+    assert (x, y, p) == (reg0.split(" | ")[6], flat.split(" | ")[6], reg0.split(" | ")[7])
+    assert x != y and "[0.080," not in x  # five seeds: not simply the worst to the best seed
 
 
 def test_a_method_with_fewer_than_three_seeds_is_pending(logs):
@@ -139,13 +168,14 @@ def test_a_pilot_leaves_chance_at_the_first_of_two_evaluations_in_a_row_clear_of
 
 def test_the_follow_up_lines_are_the_pilots_lines_for_other_seeds_and_methods_and_put_pick_and_slide_lambda0_last(
         logs, tmp_path, monkeypatch):
-    for line in open(os.path.join(os.path.dirname(fig3.__file__), "jobs_fig3.txt")):  # the real pilots' lines
-        if any(line.startswith(f"{task}/") for task in fig3.PILOTS):
+    for line in open(os.path.join(os.path.dirname(fig3.__file__), "fig3", "jobs.txt")):  # the real pilots' lines
+        if any(line.startswith(f"{task.removeprefix('fig3/')}/") for task in fig3.PILOTS):
             log, flags = line.split(" ", 1)
             task, method, seed = log.rsplit("/", 2)
             epochs = int(flags.split("--epochs ")[1].split()[0])
-            assert fig3.job_line(task, method, int(seed[4:-4]), epochs) == line.strip()
-    (tmp_path / "jobs_fig3.txt").write_text(  # pilots of 16 epochs, EggRotate's of 4
+            assert fig3.job_line(f"fig3/{task}", method, int(seed[4:-4]), epochs) == line.strip()
+    (tmp_path / "fig3").mkdir()
+    (tmp_path / "fig3" / "jobs.txt").write_text(  # pilots of 16 epochs, EggRotate's of 4
         "".join(fig3.job_line(t, m, 0, n) + "\n" for t, n in [("fig3/pickandplace", 16), ("fig3/slide", 16),
                                                             ("fig3/eggrotate", 4)] for m in ("hier_reg1", "flat")))
     jobs.results_jobs.cache_clear()
@@ -165,7 +195,7 @@ def test_the_follow_up_lines_are_the_pilots_lines_for_other_seeds_and_methods_an
     assert lines[egg + 5: egg + 8] == [fig3.job_line("fig3/eggrotate", "hier_reg0", k, 5) for k in range(3)]
     assert lines[-3:] == [fig3.job_line("fig3/pickandplace", "hier_reg0", k, 6) for k in range(3)]  # last
     assert [line for line in lines if "give it --epochs" in line] == [  # only EggRotate's pilots are shorter
-        f"# fig3/eggrotate/{m}/seed0.csv: give it --epochs 5 (it resumes from its checkpoint)" for m in ("flat", "hier_reg1")]
+        f"# eggrotate/{m}/seed0.csv: give it --epochs 5 (it resumes from its checkpoint)" for m in ("flat", "hier_reg1")]
 
 
 def test_a_pilot_longer_than_its_follow_ups_is_scored_at_their_length_and_drawn_and_reported_whole(

@@ -19,13 +19,10 @@ pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR
 
 
 def a_run(tmp_path) -> str:
-    """A stand-in for an mhrl.py snapshot: it has mhrl's parent_death_signal (which the launcher
-    takes from the script it runs), says that it runs, and notes a SIGTERM in a file."""
+    """A stand-in for an mhrl.py snapshot: it says that it runs, and notes a SIGTERM in a file."""
     script = tmp_path / "mhrl_snapshot.py"
     script.write_text(textwrap.dedent(f"""\
         import signal, sys, time
-        sys.path.insert(0, {os.path.dirname(HERE)!r})
-        from mhrl import parent_death_signal
 
 
         def terminated(signum, frame):

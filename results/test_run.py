@@ -78,18 +78,20 @@ def nothing_left_running(marker: str, seconds: float = 30) -> bool:
 
 def test_runner_runs_resumes_skips_finished_jobs_and_retries_a_failed_one_once(tmp_path):
     runs = str(tmp_path / "runs")
-    first = tmp_path / "first.txt"
+    experiment = tmp_path / "exp"  # a job's name: the jobs file's folder, then its log's path
+    experiment.mkdir()
+    first = experiment / "first.txt"
     first.write_text(f"# two tiny runs\nhier/seed0.csv {TINY} --epochs 1\n"
                      f"flat/seed0.csv {TINY} --agent flat --epochs 1\n")
     done = run_batch(str(first), runs)
     assert done.returncode == 0, done.stdout + done.stderr
-    assert epochs_in(tmp_path / "hier/seed0.csv") == [1]  # beside the jobs file, one row per epoch
-    assert epochs_in(tmp_path / "flat/seed0.csv") == [1]
-    assert os.path.exists(os.path.join(runs, "hier-seed0.pt")) and os.path.exists(os.path.join(runs, "flat-seed0.pt"))
+    assert epochs_in(experiment / "hier/seed0.csv") == [1]  # beside the jobs file, one row per epoch
+    assert epochs_in(experiment / "flat/seed0.csv") == [1]
+    assert all(os.path.exists(os.path.join(runs, f"exp-{agent}-seed0.pt")) for agent in ("hier", "flat"))
 
-    flat_files = [tmp_path / "flat/seed0.csv", *(os.path.join(runs, "flat-seed0" + ext) for ext in (".pt", ".out"))]
+    flat_files = [experiment / "flat/seed0.csv", *(os.path.join(runs, f"exp-flat-seed0{ext}") for ext in (".pt", ".out"))]
     untouched = [os.stat(path).st_mtime_ns for path in flat_files]
-    second = tmp_path / "second.txt"
+    second = experiment / "second.txt"
     second.write_text(f"hier/seed0.csv {TINY} --epochs 2\nflat/seed0.csv {TINY} --agent flat --epochs 1\n"
                       f"bad/seed0.csv {TINY} --epochs 1 --no-such-flag\n")
     done = run_batch(str(second), runs, "--at-once", "1")
@@ -103,17 +105,27 @@ def test_runner_runs_resumes_skips_finished_jobs_and_retries_a_failed_one_once(t
         i for i, line in enumerate(lines) if line.startswith("FAILED: bad/seed0.csv")), out
     # The finished job was not run again; the other one continued from its checkpoint.
     assert [os.stat(path).st_mtime_ns for path in flat_files] == untouched
-    assert epochs_in(tmp_path / "hier/seed0.csv") == [1, 2]
-    assert " --resume " in open(os.path.join(runs, "hier-seed0.out")).readline()
+    assert epochs_in(experiment / "hier/seed0.csv") == [1, 2]
+    assert " --resume " in open(os.path.join(runs, "exp-hier-seed0.out")).readline()
     # The bad job: reported with its last line of output, tried once more, then given up.
     reports = [line for line in out.splitlines() if line.startswith("FAILED: bad/seed0.csv")]
     assert len(reports) == 2, out
     assert "try 1 of 2; trying again" in reports[0] and "try 2 of 2)" in reports[1]
     assert out.count("mhrl.py: error: unrecognized arguments: --no-such-flag") == 2, out
-    assert not os.path.exists(tmp_path / "bad/seed0.csv")
+    assert not os.path.exists(experiment / "bad/seed0.csv")
     assert "0 queued, 1 failed" in out.splitlines()[-1]
     # Nothing of ours is left running: no training run, no Ray worker started from this folder.
     assert still_running(str(tmp_path)) == []
+
+
+def test_a_jobs_name_is_its_folder_and_log_path_and_the_runs_folder_is_named_after_the_folder(tmp_path):
+    """Checkpoints keep one name however the jobs file is laid out: results/fig3/jobs.txt's
+    fetchpush/flat/seed0.csv is fig3-fetchpush-flat-seed0, in ~/mhrl-runs/fig3/ unless --runs-dir says."""
+    (tmp_path / "fig3").mkdir()
+    (tmp_path / "fig3" / "jobs.txt").write_text(f"fetchpush/flat/seed0.csv {TINY} --epochs 1\n")
+    [job] = jobs.read_jobs(str(tmp_path / "fig3" / "jobs.txt"))
+    assert job.name == "fig3-fetchpush-flat-seed0"
+    assert run.default_runs_dir(str(tmp_path / "fig3" / "jobs.txt")) == os.path.expanduser("~/mhrl-runs/fig3")
 
 
 def test_a_job_with_minutes_is_finished_by_its_clock_and_a_resume_gets_what_the_budget_has_left(tmp_path):
@@ -170,8 +182,9 @@ def test_a_second_runner_given_a_job_that_is_running_refuses_it_and_leaves_its_f
         second = run_batch(str(jobs_file), runs, "--retries", "0", "--only", "slow/*")
         assert second.returncode == 1, second.stdout + second.stderr
         assert "so 1 run at a time" in second.stdout  # one job to run, so one slot however many CPUs
-        assert "slow-seed0.pt' is in use by another mhrl run (pid" in second.stdout, second.stdout
-        assert os.path.exists(os.path.join(runs, "slow-seed0.csv"))  # not removed as a stale log
+        name = f"{tmp_path.name}-slow-seed0"  # the jobs file's folder, then the log's path
+        assert f"{name}.pt' is in use by another mhrl run (pid" in second.stdout, second.stdout
+        assert os.path.exists(os.path.join(runs, f"{name}.csv"))  # not removed as a stale log
         assert first.poll() is None  # and the first runner's run goes on
     finally:
         first.send_signal(signal.SIGINT)
@@ -186,8 +199,9 @@ def test_status_lists_finished_resumable_and_not_started_jobs_and_runs_nothing(t
                                        f"c/seed0.csv {TINY} --epochs 1\n")
     (tmp_path / "a").mkdir()
     (tmp_path / "a/seed0.csv").write_text("epoch\n1\n2\n")  # finished: both epochs are beside the jobs file
-    (runs / "b-seed0.pt").write_bytes(b"")  # stopped after its first epoch, with its checkpoint
-    (runs / "b-seed0.csv").write_text("epoch\n1\n")
+    b = f"{tmp_path.name}-b-seed0"  # the job's name: the jobs file's folder, then its log's path
+    (runs / f"{b}.pt").write_bytes(b"")  # stopped after its first epoch, with its checkpoint
+    (runs / f"{b}.csv").write_text("epoch\n1\n")
     assert run.main([str(tmp_path / "jobs.txt"), "--runs-dir", str(runs), "--status"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "finished     a/seed0.csv (2 epochs)"
@@ -200,5 +214,5 @@ def test_status_lists_finished_resumable_and_not_started_jobs_and_runs_nothing(t
     with pytest.raises(SystemExit):
         run.main([str(tmp_path / "jobs.txt"), "--runs-dir", str(runs), "--status", "--only", "d/*"])
     assert "--only d/*: no job of" in capsys.readouterr().err
-    assert sorted(os.listdir(runs)) == ["b-seed0.csv", "b-seed0.pt"]  # nothing was run, no snapshot written
+    assert sorted(os.listdir(runs)) == [f"{b}.csv", f"{b}.pt"]  # nothing was run, no snapshot written
 

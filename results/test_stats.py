@@ -29,7 +29,7 @@ def test_a_claim_of_no_difference_can_be_refuted_but_not_confirmed():
 
 def test_with_three_seeds_the_iqm_is_the_mean_and_its_95_interval_spans_worst_to_best_seed():
     # Trimming 25% of 3 runs removes none; each all-one-seed resample has probability 1/27 > 2.5%.
-    iqm, low, high = stats.iqm_interval(np.array([0.1, 0.4, 0.2]))
+    iqm, low, high = stats.iqm_interval(np.array([0.1, 0.4, 0.2]), "exp", "hier", "final")
     assert np.isclose(iqm, 0.7 / 3) and np.isclose(low, 0.1) and np.isclose(high, 0.4)
 
 
@@ -38,16 +38,46 @@ def test_probability_of_improvement_is_one_when_every_run_is_better_and_counts_t
     assert stats.improvement_probability(np.array([0.2, 0.2, 0.2]), np.array([0.2, 0.2, 0.2]))[0] == 0.5
 
 
-def test_an_interval_depends_on_its_scores_only_not_on_the_intervals_computed_before_it():
-    """rliable resamples with numpy's global generator: each bootstrap reseeds it, and restores it."""
-    five = np.array([0.640, 0.607, 0.080, 0.837, 0.727])  # FetchPush lambda=0, where two tables disagreed
-    first = stats.iqm_interval(five)
-    stats.improvement_probability(five, five[::-1] - 0.1)
+FIVE = np.array([0.640, 0.607, 0.080, 0.837, 0.727])  # FetchPush lambda=0's final scores
+
+
+def test_an_interval_depends_on_its_scores_and_names_only_not_on_what_was_computed_before_it():
+    """rliable resamples with numpy's global generator: each bootstrap reseeds it, by the names of its
+    comparison, and restores it."""
+    names = ("fig3/fetchpush", "hier_reg0", "final")
+    first = stats.iqm_interval(FIVE, *names)
+    stats.improvement_probability(FIVE, FIVE[::-1] - 0.1, "fig3/fetchpush", "hier_reg0", "flat", "final")
     np.random.seed(12345)
     outside = np.random.get_state()[1].copy()
-    assert stats.iqm_interval(five) == first
-    assert stats.improvement_probability(five, five - 0.1) == stats.improvement_probability(five, five - 0.1)
+    assert stats.iqm_interval(FIVE, *names) == first
     assert (np.random.get_state()[1] == outside).all()  # the caller's generator is left as it was
+    # The seed is the names' sha256, not Python's salted hash(): another process draws the same.
+    assert stats.comparison_seed(*names) == int.from_bytes(
+        __import__("hashlib").sha256("\x1f".join(names).encode()).digest()[:4], "little")
+    assert stats.comparison_seed("fig3/fetchpush", "hier_reg0") != stats.comparison_seed("fig3/fetchpush", "hier_reg1")
+
+
+def test_a_comparison_has_one_interval_whatever_else_its_bootstrap_resamples_and_in_which_order(monkeypatch):
+    """Each key of a bootstrap is resampled under the seed of its own names: the same method's
+    interval alone, first or last among others (as an aggregate computes them) is the same. (One
+    stream for all the keys, as rliable draws them, gave flat [0.184, 0.789] first and [0.163, 0.771]
+    last on these scores, with 500 resamples.)"""
+    monkeypatch.setattr(stats, "REPS", 500)
+    scores = {"flat": [0.637, 0.270, 0.041, 0.017, 0.813, 0.913, 0.607, 0.729],  # 8 seeds: an interval that
+              "hier_reg0": [0.544, 0.935, 0.816, 0.003, 0.857, 0.034, 0.730, 0.176],  # depends on its resamples
+              "hier_reg1": [0.863, 0.541, 0.300, 0.423, 0.028, 0.124, 0.671, 0.647]}
+    runs = {m: np.array(x).reshape(-1, 1) for m, x in scores.items()}
+
+    def iqm(s):
+        return np.array([stats.metrics.aggregate_iqm(s)])
+    together = stats.bootstrap(runs, iqm, "fig3/fetchpush")[1]
+    backwards = stats.bootstrap({m: runs[m] for m in reversed(runs)}, iqm, "fig3/fetchpush")[1]
+    alone = {m: stats.bootstrap({m: runs[m]}, iqm, "fig3/fetchpush")[1][m] for m in runs}
+    for method in runs:
+        assert (together[method] == backwards[method]).all() and (together[method] == alone[method]).all()
+    # Its seed is of its names, not a constant: another comparison of the same scores resamples otherwise.
+    other = stats.bootstrap({"flat": runs["flat"]}, iqm, "fig3/pointmaze")[1]
+    assert not (other["flat"] == alone["flat"]).all()
 
 
 def test_every_method_a_claim_compares_has_committed_logs_and_every_experiment_a_chance_level():
@@ -77,8 +107,9 @@ def study(tmp_path, monkeypatch):
     monkeypatch.setattr(stats, "CLAIMS", [stats.Claim("hier beats flat", [
         stats.Comparison("exp", "hier", ">", "flat"), stats.Comparison("exp", "flat", ">", "chance")])])
     jobs.results_jobs.cache_clear()
-    lines = [f"exp/{m}/seed{k}.csv --env FetchPush-v4 --epochs 3 --seed {k}" for m in ("flat", "hier") for k in range(3)]
-    (tmp_path / "jobs_exp.txt").write_text("# a study\n" + "\n".join(lines) + "\n")
+    lines = [f"{m}/seed{k}.csv --env FetchPush-v4 --epochs 3 --seed {k}" for m in ("flat", "hier") for k in range(3)]
+    (tmp_path / "exp").mkdir()
+    (tmp_path / "exp" / "jobs.txt").write_text("# a study\n" + "\n".join(lines) + "\n")
 
     def write_log(method: str, seed: int, success: float, code: str | list | None, epochs: int = 3) -> None:
         """code: the code_sha256 of every row, or of each row (a run resumed under other code; "" for
