@@ -51,8 +51,8 @@ import torch.nn.functional as F
 # Settings: the authors' defaults (tutorial.md, "The authors' settings"). The command line is built
 # from this dataclass, one flag per field, its help the field's description.
 # ==================================================================================================
-def setting(default, help: str, choices=None, nargs=None):
-    return field(default=default, metadata={"help": help, "choices": choices, "nargs": nargs})
+def setting(default, help: str, choices=None):
+    return field(default=default, metadata={"help": help, "choices": choices})
 
 
 @dataclass
@@ -122,8 +122,8 @@ class Settings:
     eval: str = setting("", "evaluate this checkpoint, print its success rate and exit")
     resume: str = setting("", "continue the run saved in this checkpoint")
     export_worker: tuple = setting((), "CKPT OUT: write the worker of checkpoint CKPT alone to the ONNX file OUT, "
-                                   "normalisers folded in (raw observation and goal in, raw action out), and time "
-                                   "it; needs onnx, onnxscript and onnxruntime (results/requirements.txt)", nargs=2)
+                                   "normalisers folded in (raw observation and goal in, raw action out), and check "
+                                   "it in onnxruntime; needs onnx, onnxscript and onnxruntime (results/requirements.txt)")
 
     @property
     def lam(self) -> float:
@@ -983,10 +983,12 @@ class Trainer:
 # ==================================================================================================
 # Threads, clocks and vector envs.
 # ==================================================================================================
+def available_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def update_threads(s: Settings) -> int:
-    """--threads, or (0) every core this process may use."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return s.threads if s.threads > 0 else cores
+    return s.threads if s.threads > 0 else available_cores()
 
 
 @contextlib.contextmanager
@@ -1025,7 +1027,7 @@ def make_envs(info: EnvInfo, s: Settings):
     off = gym.vector.AutoresetMode.DISABLED
     if s.vector == "async":
         envs = gym.vector.AsyncVectorEnv([make] * s.episodes, autoreset_mode=off, context="spawn",
-                                         max_concurrency=update_threads(dataclasses.replace(s, threads=0)))
+                                         max_concurrency=available_cores())
         return envs, envs
     envs = gym.vector.SyncVectorEnv([make] * s.episodes, autoreset_mode=off)
     if s.eval_episodes <= s.episodes:
