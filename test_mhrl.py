@@ -1649,11 +1649,11 @@ if __name__ == "__main__":
 """
 
 
-@pytest.mark.parametrize("vector", ["sync", "async"])
-def test_mhrl_imports_and_trains_without_posix_only_modules_and_with_spawned_env_workers(tmp_path, vector):
-    """Windows has no fcntl and no prctl, and macOS and Windows start processes by spawn: a run there
-    trains, writes its files, resumes, and logs the numbers of an ordinary in-process run (its
-    evaluation episodes run on the collection envs, in both vector modes)."""
+def test_mhrl_imports_and_trains_without_posix_only_modules_and_with_spawned_env_workers(tmp_path):
+    """Windows has no fcntl and no prctl, and macOS and Windows start processes by spawn: a run there,
+    its envs in spawned AsyncVectorEnv workers, trains, writes its files, resumes, and logs the numbers
+    of an ordinary in-process sync run (the evaluation episodes run on the collection envs in both)."""
+    vector = "async"
     script = tmp_path / "portable.py"
     script.write_text(PORTABILITY_SCRIPT)
     log, checkpoint = tmp_path / f"{vector}.csv", tmp_path / f"{vector}.pt"
@@ -1670,7 +1670,8 @@ def test_mhrl_imports_and_trains_without_posix_only_modules_and_with_spawned_env
     assert numbers(read_csv(log)) == numbers(read_csv(reference))
 
 
-INTERRUPTS = [("sync", signal.SIGINT), ("async", signal.SIGINT), ("async", signal.SIGTERM), ("sync", signal.SIGTERM)]
+# SIGTERM's handler is the same in both vector modes: async, whose workers must end too, tests it.
+INTERRUPTS = [("sync", signal.SIGINT), ("async", signal.SIGINT), ("async", signal.SIGTERM)]
 # Planner diagnostics are float32 numpy means, which were seen to differ in the last bit between an
 # interrupted-and-resumed run and an uninterrupted one; every other column must match exactly.
 DIAGNOSTIC_COLUMNS = {"bound_gap", "subgoal_to_goal", "subgoal_to_achieved"}
