@@ -1,7 +1,7 @@
 """Speed figures: mhrl's update against a plain one computing the same maths, mhrl's update in fp32
 against the same update with bf16 matrix products (--precision bf16), and whole epochs.
 
-    python results/speed.py [--threads 2] [--repeats 20]
+    python results/speed.py [--threads 2] [--repeats 20] [--batch-size 1024]
     python results/speed.py --threads 1 --profile bf16     # torch.profiler's table of five bf16 updates
     python results/speed.py --epoch FetchPush-v4 [--threads 2] [-- MHRL FLAGS]
 
@@ -149,6 +149,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--profile", choices=["fp32", "bf16"], help="print torch.profiler's table of 5 updates and stop")
     parser.add_argument("--epoch", metavar="ENVS", help="comma-separated env ids: time one epoch of each")
+    parser.add_argument("--batch-size", type=int, default=1024, help="the updates' minibatch (the authors': 1024)")
     argv = sys.argv[1:]
     mhrl_args = argv[argv.index("--") + 1:] if "--" in argv else []
     args = parser.parse_args(argv[:argv.index("--")] if "--" in argv else argv)
@@ -159,7 +160,7 @@ def main() -> None:
             raise SystemExit(f"speed.py: error: {error}")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    settings = mhrl.Settings()  # the authors' settings: hier, small worker, 2 hops, lambda 1, batch 1024
+    settings = mhrl.Settings(batch_size=args.batch_size)  # the authors' settings: hier, small worker, 2 hops, lambda 1
     info = mhrl.EnvInfo("FetchPush-v4", 25, 3, 4, 1.0, 50, 0.0, "is_success", False)
     fast = mhrl.Agent(settings, info)
     plain, plain_fused, fast_bf16, fast_twin, fast_autocast = (copy.deepcopy(fast) for _ in range(5))
