@@ -111,8 +111,8 @@ class Settings:
                              "--resume trains on)")
     precision: str = setting("auto", "bf16: hidden layers' matrix products in bf16, heads, losses, optimiser in fp32; "
                              "auto: bf16 where the CPU has AMX-BF16, else fp32", ["auto", "fp32", "bf16"])
-    vector: str = setting("sync", "sync: every env in this process; async: Gymnasium's AsyncVectorEnv, a process per env",
-                          ["sync", "async"])
+    vector: str = setting("sync", "sync: every env in this process; async: Gymnasium's AsyncVectorEnv, a process "
+                          "per env", ["sync", "async"])
     log: str = setting("", "CSV file that gets one row per epoch (a fresh run refuses one that holds rows; "
                        "a resume continues its run's own log)")
     save: str = setting("", "checkpoint rewritten atomically after every epoch (a fresh run refuses an existing "
@@ -123,7 +123,7 @@ class Settings:
     resume: str = setting("", "continue the run saved in this checkpoint")
     export_worker: tuple = setting((), "CKPT OUT: write the worker of checkpoint CKPT alone to the ONNX file OUT, "
                                    "normalisers folded in (raw observation and goal in, raw action out), and check "
-                                   "it in onnxruntime; needs onnx, onnxscript and onnxruntime (results/requirements.txt)")
+                                   "it in onnxruntime; needs onnx, onnxscript, onnxruntime (results/requirements.txt)")
 
     @property
     def lam(self) -> float:
@@ -1143,7 +1143,8 @@ class Progress:
         means = " ".join(f"{k[:-5]} {float(loss_sums[k]) / max(updates, 1):.3g}"
                          for k in ["critic_loss", "worker_loss", "planner_loss"] if k in loss_sums)
         status = (f"env steps {trainer.env_steps} | {updates / max(in_epoch, 1e-9):.1f} updates/s | {means} | "
-                  f"epoch ETA {format_duration(epoch_eta)} | run ETA {format_duration(epoch_eta + epochs_after * per_epoch)}")
+                  f"epoch ETA {format_duration(epoch_eta)} | "
+                  f"run ETA {format_duration(epoch_eta + epochs_after * per_epoch)}")
         if self.bar is not None:
             self.bar.set_description_str(f"epoch {trainer.epoch + 1}/{s.epochs}", refresh=False)
             self.bar.set_postfix_str(status, refresh=False)
@@ -1167,14 +1168,14 @@ class Progress:
         """At each epoch end, after its files: start the next epoch's clock; stop for --minutes?"""
         trainer, s, now = self.trainer, self.trainer.s, time.perf_counter()
         self.epoch_seconds, self.epoch_started, self.updates_at_start = now - self.epoch_started, now, trainer.updates
+        stop = bool(s.minutes) and self.trained_seconds() >= 60 * s.minutes and trainer.epoch < s.epochs
         if self.bar is not None:
-            self.bar.reset()
-        if not (s.minutes and self.trained_seconds() >= 60 * s.minutes and trainer.epoch < s.epochs):
-            return False
-        print(f"mhrl: stopping after epoch {trainer.epoch}: --minutes {s.minutes:g} reached "
-              f"({self.trained_seconds() / 60:.1f} min)" + (f"; continue with --resume {s.save}" if s.save else ""),
-              flush=True)
-        return True
+            self.bar.close() if stop else self.bar.reset()
+        if stop:
+            print(f"mhrl: stopping after epoch {trainer.epoch}: --minutes {s.minutes:g} reached "
+                  f"({self.trained_seconds() / 60:.1f} min)" + (f"; continue with --resume {s.save}" if s.save else ""),
+                  flush=True)
+        return stop
 
 
 def run(trainer: Trainer) -> None:
@@ -1201,7 +1202,7 @@ def run(trainer: Trainer) -> None:
         trainer.train(after_cycle, after_epoch)
     except (EOFError, ConnectionError):  # a pipe to an AsyncVectorEnv worker, or stdout's (main handles that)
         workers = {p.sentinel: p for p in getattr(trainer.envs, "processes", [])}
-        ended = multiprocessing.connection.wait(list(workers), timeout=1)  # a worker's end may lag its pipe's
+        ended = workers and multiprocessing.connection.wait(list(workers), timeout=1)  # its end may lag its pipe's
         if not ended:
             raise
         workers[ended[0]].join()
@@ -1487,7 +1488,8 @@ def resumed_settings(asked: Settings, given: set[str], state: dict) -> Settings:
                          f"run's log '{saved.log}' may have gone on without it: give this resume a --log of its "
                          "own, or --overwrite to rewrite that one from the checkpoint")
     return dataclasses.replace(saved, resume=asked.resume, save=asked.save if "save" in given else asked.resume,
-                               **{n: getattr(asked if n in given else saved, n) for n in ("log", "epochs", "precision")},
+                               **{n: getattr(asked if n in given else saved, n)
+                                  for n in ("log", "epochs", "precision")},
                                **{n: getattr(asked, n) for n in INVOCATION_SETTINGS})
 
 
@@ -1523,7 +1525,8 @@ RULES = [("at least 1", lambda v: v >= 1, ["epochs", "cycles", "episodes", "batc
                                           "minutes", "reg", "action_noise", "action_penalty"]),
          ("in [0, 1]", lambda v: 0 <= v <= 1, ["rho", "relabel_prob", "random_action_prob"]),
          ("> 0", lambda v: v > 0, ["lr", "clip_obs", "clip_normalised", "std_floor"]),
-         ("in (0, 1)", lambda v: 0 < v < 1, ["gamma"]), ("at most 16 (the paper uses 1-4)", lambda v: v <= 16, ["hops"])]
+         ("in (0, 1)", lambda v: 0 < v < 1, ["gamma"]),
+         ("at most 16 (the paper uses 1-4)", lambda v: v <= 16, ["hops"])]
 
 
 def check_settings(s: Settings) -> None:
