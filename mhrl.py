@@ -1068,7 +1068,9 @@ class FP32Linear(nn.Linear):
 def use_matmul_precision(agent: Agent, precision: str) -> None:
     """Under bf16, every Linear that a LayerNorm follows becomes a BF16Linear, every other one an
     FP32Linear. Classes change in place: parameters, optimisers and checkpoints are as in fp32."""
-    for block in (m for name in agent.NETWORKS for m in getattr(agent, name).modules() if precision == "bf16"):
+    if precision != "bf16":
+        return
+    for block in (m for name in agent.NETWORKS for m in getattr(agent, name).modules()):
         if isinstance(block, nn.Sequential):
             for i, layer in enumerate(block):
                 if type(layer) is nn.Linear:
@@ -1713,8 +1715,8 @@ def export_worker(checkpoint: str, out: str) -> int:
             raise UsageError(f"cannot write '{out}' ({describe(error)})") from None
         finally:
             exporter_log.setLevel(level)
-        session = onnxruntime.InferenceSession(out, providers=["CPUExecutionProvider"])
-        difference = np.abs(session.run(None, {"observation": observation, "goal": goal.numpy()})[0] - expected).max()
+        runtime = onnxruntime.InferenceSession(out, providers=["CPUExecutionProvider"])
+        difference = np.abs(runtime.run(None, {"observation": observation, "goal": goal.numpy()})[0] - expected).max()
     finally:
         trainer.close()
     print(f"{out}: the {agent.s.worker} worker of {checkpoint} ({info.env_id}), "

@@ -1402,8 +1402,8 @@ def test_the_exported_worker_gives_the_agents_actions_in_onnxruntime_on_real_sta
     finally:
         trainer.close()
     assert len(set(mhrl.quadrant_of(state).tolist())) == 4
-    session = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
-    got = session.run(None, {"observation": state, "goal": sent})[0]
+    runtime = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
+    got = runtime.run(None, {"observation": state, "goal": sent})[0]
     assert got.shape == expected.shape and np.abs(got - expected).max() < 1e-5
 
 
@@ -1557,7 +1557,7 @@ def within(seconds: float, condition) -> bool:
 
 
 def start_long_run(folder, vector: str) -> subprocess.Popen:
-    """python mhrl.py in a session of its own (its own process group, as a job in a terminal), for
+    """python mhrl.py in its own process group (as a job in a terminal), for
     1000 epochs of FetchPush at the TINY schedule, logging run.csv and saving run.pt in folder."""
     return subprocess.Popen([sys.executable, MHRL, "--env", "FetchPush-v4", *TINY, "--precision", "fp32",
                              "--vector", vector, "--epochs", "1000", "--log", str(folder / "run.csv"),

@@ -144,7 +144,7 @@ def read_rows(path: str) -> list[dict]:
 def end_process_group(process: subprocess.Popen) -> None:
     """SIGTERM to the run and its env processes (its own process group), SIGKILL to whatever is
     left after STOP_GRACE seconds, then reap the run."""
-    group = process.pid  # start_new_session: the run leads a group of its own
+    group = process.pid  # the run leads a process group of its own
     try:
         os.killpg(group, signal.SIGTERM)
     except ProcessLookupError:  # the whole group has ended already
