@@ -842,7 +842,7 @@ class Trainer:
     generator, the counters and the log rows, all saved in every checkpoint."""
 
     def __init__(self, s: Settings):
-        self.s = s = dataclasses.replace(s, precision=resolve_precision(s.precision))
+        self.s = s = dataclasses.replace(s, precision=resolve_precision(s.precision, s.batch_size))
         self.env, self.info = probe_env(s.env)
         if s.worker == "quadrants" and not self.info.has_quadrants:
             self.env.close()
@@ -1045,7 +1045,8 @@ def close_envs(*envs) -> None:
 
 
 # ==================================================================================================
-# Precision: bf16 matrix products where the CPU has a bf16 matrix engine (Intel AMX), fp32 elsewhere.
+# Precision: bf16 matrix products where the CPU computes them in hardware (Intel AMX, AVX512-BF16)
+# and they pay for the run's batch, fp32 elsewhere.
 # Only the hidden layers' products are rounded. Q spans [-1/(1-gamma), 0] = [-50, 0] and bf16 keeps 8
 # significant bits (values near -30 are 0.125 apart, the size of the TD errors the critic learns
 # from), so heads, distances, Q, targets, losses, normalisers, Polyak averaging and Adam stay fp32.
@@ -1097,12 +1098,26 @@ def cpu_has_bf16_products(cpuinfo: str = "/proc/cpuinfo") -> bool:
     return bool({"amx_bf16", "avx512_bf16"} & cpu_flags(cpuinfo))
 
 
-def resolve_precision(precision: str) -> str:
-    """auto: bf16 where the CPU has AMX-BF16, else fp32. On AMX, bf16 learned as fp32 did in an A/B
-    of 3 seeds per precision on FetchPush and PointMaze (results/README.md, "Precision")."""
+BF16_MIN_BATCH_WITHOUT_AMX = 512  # AVX512-BF16's dot products pay from here (resolve_precision)
+
+
+def resolve_precision(precision: str, batch_size: int, flags: set[str] | None = None) -> str:
+    """auto: bf16 where the CPU's bf16 products make this run's updates faster, else fp32. The choice
+    is a function of the CPU's flags and the batch, never of the load, so a run's precision is known
+    before it starts (and is recorded in its log and checkpoint). Measured on two cores
+    (results/README.md, "Speed"):
+    - AMX-BF16 (Intel Sapphire Rapids and later): bf16 at every batch.
+    - AVX512-BF16 without AMX (AMD Zen 4 and later): bf16 from batch 512 (the authors' 1024), where
+      the update is ~1.4x faster; at the laptop preset's 256 the epoch gains nothing, so fp32.
+    - neither: fp32, as bf16 products are emulated, ~50x slower.
+    bf16 learned as fp32 did in an A/B of 3 seeds per precision on FetchPush and PointMaze
+    (results/README.md, "Precision"); both engines round the products the same way."""
     if precision != "auto":
         return precision
-    return "bf16" if cpu_has_amx_bf16() else "fp32"
+    flags = cpu_flags() if flags is None else flags
+    if "amx_bf16" in flags or ("avx512_bf16" in flags and batch_size >= BF16_MIN_BATCH_WITHOUT_AMX):
+        return "bf16"
+    return "fp32"
 
 
 # ==================================================================================================

@@ -134,11 +134,12 @@ def epoch_benchmark(env_ids: list[str], mhrl_args: list[str], threads: int) -> N
             gflop = count_update_flops(trainer) / 1e9
         finally:
             trainer.close()
+        picked = "  <- auto" if auto and mhrl.resolve_precision("auto", s.batch_size) == s.precision else ""
         print(f"{s.env:34s} {s.precision:>5s} {row['epoch_seconds']:7.1f} {row['collect_seconds']:7.1f} "
               f"{row['update_seconds']:7.1f} {row['eval_seconds']:6.1f} {row['env_steps'] / row['collect_seconds']:8.0f} "
               f"{row['updates'] / row['update_seconds']:7.2f} {1000 * row['update_seconds'] / row['updates']:7.1f} "
               f"{gflop:7.2f} {gflop * row['updates'] / row['update_seconds']:7.1f}  {s.cycles} cycles x "
-              f"{s.episodes} episodes x {s.updates} updates of {s.batch_size}, {s.eval_episodes} eval episodes",
+              f"{s.episodes} episodes x {s.updates} updates of {s.batch_size}, {s.eval_episodes} eval episodes{picked}",
               flush=True)
 
 
