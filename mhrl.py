@@ -1098,20 +1098,22 @@ def cpu_has_bf16_products(cpuinfo: str = "/proc/cpuinfo") -> bool:
     return bool({"amx_bf16", "avx512_bf16"} & cpu_flags(cpuinfo))
 
 
-BF16_MIN_BATCH_WITHOUT_AMX = 512  # AVX512-BF16's dot products pay from here (resolve_precision)
+BF16_MIN_BATCH_WITHOUT_AMX = 256  # AVX512-BF16's dot products pay from here (resolve_precision)
 
 
 def resolve_precision(precision: str, batch_size: int, flags: set[str] | None = None) -> str:
-    """auto: bf16 where the CPU's bf16 products make this run's updates faster, else fp32. The choice
-    is a function of the CPU's flags and the batch, never of the load, so a run's precision is known
-    before it starts (and is recorded in its log and checkpoint). Measured on two cores
-    (results/README.md, "Speed"):
-    - AMX-BF16 (Intel Sapphire Rapids and later): bf16 at every batch.
-    - AVX512-BF16 without AMX (AMD Zen 4 and later): bf16 from batch 512 (the authors' 1024), where
-      the update is ~1.4x faster; at the laptop preset's 256 the epoch gains nothing, so fp32.
+    """auto: bf16 where the CPU's bf16 products make this run faster, else fp32. The choice is a
+    function of the CPU's flags and the batch, never of the load, so a run's precision is known
+    before it starts (and is recorded in its log and checkpoint). Measured on two cores, hierarchy,
+    small worker (results/README.md, "Speed"):
+    - AMX-BF16 (Intel Sapphire Rapids and later): bf16 at every batch. FetchPush epoch 211 s, not 276.
+    - AVX512-BF16 without AMX (AMD Zen 4 and later): bf16 from batch 256. FetchPush epoch (batch
+      1024) 280 s, not 440; PointMaze at the laptop preset (batch 256) 26 s, not 32. Below 256 the
+      update is no faster (batch 128: 28.5 ms against 29.9; 64: 22.9 against 21.9).
     - neither: fp32, as bf16 products are emulated, ~50x slower.
-    bf16 learned as fp32 did in an A/B of 3 seeds per precision on FetchPush and PointMaze
-    (results/README.md, "Precision"); both engines round the products the same way."""
+    bf16 learned as fp32 did in an A/B of 3 seeds per precision on FetchPush and PointMaze, on AMX;
+    AVX512-BF16 rounds the products as AMX does, up to the order of fp32 additions
+    (results/README.md, "Precision")."""
     if precision != "auto":
         return precision
     flags = cpu_flags() if flags is None else flags

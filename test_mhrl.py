@@ -1048,7 +1048,7 @@ def test_four_small_workers_have_fewer_parameters_than_one_capable_worker(env_id
 # The one schedule of the runs through main() (the other is LEARNING_RUN, at the end): two cycles, each
 # of two episodes and three updates of 16, so that the log's update count (cycles x updates) tells
 # cycles from updates. On FetchPush (50-step episodes) an epoch takes about a second in this process.
-# TINY_PRESET is the same schedule as a --preset. The precision is auto (bf16 where the CPU has AMX),
+# TINY_PRESET is the same schedule as a --preset. The precision is auto (at batch 16, bf16 only on AMX),
 # except for the runs that a fresh process resumes or repeats, which give --precision fp32: under
 # bf16 a resumed run's planner diagnostics (bound_gap, subgoal_to_*) were seen to differ from an
 # uninterrupted run's in the third digit.
@@ -1832,29 +1832,35 @@ def test_bf16_rounds_only_hidden_products_and_keeps_heads_distances_losses_and_a
         assert torch.allclose(losses[key], reference_losses[key], rtol=0.03, atol=1e-3), key
 
 
-def test_auto_precision_is_bf16_only_where_the_cpu_has_amx_bf16(tmp_path, monkeypatch):
+def test_auto_precision_is_bf16_where_the_cpu_has_bf16_products_that_pay_for_the_batch(tmp_path):
     amd = tmp_path / "amd"
     amd.write_text("processor\t: 0\nflags\t\t: fpu sse sse2 avx avx2 fma\n")
     sapphire = tmp_path / "sapphire"
     sapphire.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 amx_tile amx_int8 amx_bf16\n")
     zen4 = tmp_path / "zen4"
     zen4.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 avx512_vnni\n")
-    assert not mhrl.cpu_has_amx_bf16(str(amd))
-    assert mhrl.cpu_has_amx_bf16(str(sapphire))
-    assert not mhrl.cpu_has_amx_bf16(str(zen4))  # bf16 dot products, no matrix engine: auto stays fp32
-    assert not mhrl.cpu_has_amx_bf16(str(tmp_path / "missing"))  # not Linux: no detection, fp32
+    cpus = (amd, sapphire, zen4, tmp_path / "missing")  # missing: not Linux, no detection
+    assert [mhrl.cpu_has_amx_bf16(str(cpu)) for cpu in cpus] == [False, True, False, False]
     # Where bf16 is not emulated (the warning's test): AMX or AVX512-BF16, not AVX2 alone.
-    assert [mhrl.cpu_has_bf16_products(str(cpu)) for cpu in (amd, sapphire, zen4, tmp_path / "missing")] == \
-        [False, True, True, False]
-    for has_amx in [False, True]:
-        monkeypatch.setattr(mhrl, "cpu_has_amx_bf16", lambda: has_amx)
-        assert mhrl.resolve_precision("auto") == ("bf16" if has_amx else "fp32")
-        assert mhrl.resolve_precision("fp32") == "fp32" and mhrl.resolve_precision("bf16") == "bf16"
+    assert [mhrl.cpu_has_bf16_products(str(cpu)) for cpu in cpus] == [False, True, True, False]
+    # The rule: AMX at every batch, AVX512-BF16 from batch 256 (the laptop preset's; the authors' 1024).
+    for batch, expected in [(128, ["fp32", "bf16", "fp32", "fp32"]), (255, ["fp32", "bf16", "fp32", "fp32"]),
+                            (256, ["fp32", "bf16", "bf16", "fp32"]), (1024, ["fp32", "bf16", "bf16", "fp32"])]:
+        assert [mhrl.resolve_precision("auto", batch, mhrl.cpu_flags(str(cpu))) for cpu in cpus] == expected, batch
+    for cpu in cpus:  # a precision given outright is kept, whatever the CPU
+        for given in ["fp32", "bf16"]:
+            assert mhrl.resolve_precision(given, 1024, mhrl.cpu_flags(str(cpu))) == given
+    # The run's settings decide it: on Zen 4 the paper and laptop presets resolve to bf16, a batch of 64 to fp32.
+    for flags, expected in [(["--env", "FetchPush-v4"], "bf16"),
+                            (["--env", "PointMaze_Medium_Diverse_GR-v3", "--preset", "laptop"], "bf16"),
+                            (["--env", "FetchPush-v4", "--batch-size", "64"], "fp32")]:
+        s = mhrl.apply_preset(*mhrl.parse_args(flags))
+        assert s.precision == "auto"
+        assert mhrl.resolve_precision(s.precision, s.batch_size, mhrl.cpu_flags(str(zen4))) == expected, flags
 
 
 def test_the_log_and_checkpoint_record_the_precision_used_and_a_resume_keeps_it(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(mhrl, "cpu_has_amx_bf16", lambda: False)  # auto resolves to fp32 here
-    monkeypatch.setattr(mhrl, "cpu_has_bf16_products", lambda: False)  # and bf16 would be emulated: the warning
+    monkeypatch.setattr(mhrl, "cpu_flags", lambda cpuinfo="/proc/cpuinfo": {"avx2"})  # auto: fp32; bf16: the warning
     log, checkpoint = tmp_path / "run.csv", tmp_path / "run.pt"
     rc, out, _ = run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--epochs", "1", *TINY,
                                    "--log", str(log), "--save", str(checkpoint)])
@@ -2217,7 +2223,7 @@ def test_every_test_of_the_maths_part_is_marked_maths_and_no_other_is():
 LEARNING_RUN = ["--env", "PointMaze_UMaze-v3", "--agent", "flat", "--worker", "capable", "--hidden", "64",
                 "--capable-hidden", "64", "--epochs", "3", "--cycles", "20", "--episodes", "1", "--updates", "40",
                 "--batch-size", "256", "--rho", "0.2", "--eval-episodes", "20", "--threads", "1", "--seed", "1",
-                "--precision", "fp32"]  # the numbers above, on any CPU (auto is bf16 where there is AMX)
+                "--precision", "fp32"]  # the numbers above, on any CPU (auto would be bf16 on AMX)
 
 
 def test_agent_learns_to_reach_goals_in_a_small_maze(tmp_path, capsys):

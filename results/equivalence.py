@@ -2,8 +2,9 @@
 results/equivalences.txt.
 
     python results/equivalence.py OLD NEW      # each a path to an mhrl.py, or a git revision of this repo
+    python results/equivalence.py --precision bf16 OLD NEW   # the same runs with bf16 products
 
-Both versions train the same six small fixed-seed fp32 runs, one of each agent (flat and hierarchical;
+Both versions train the same six small fixed-seed runs (fp32, or bf16: the same machine runs both), one of each agent (flat and hierarchical;
 small, capable and quadrant workers; MRN and concat critics; FetchPush and PointMaze; lambda 0, 0.5
 and 1; 2 and 3 hops), two epochs each, in one process and one thread each, and every column of the
 two logs is compared to the last digit, except the wall times and the provenance columns (which say
@@ -28,7 +29,7 @@ NOT_COMPARED = {"collect_seconds", "update_seconds", "eval_seconds", "epoch_seco
 SETTINGS_COLUMNS = {"flat_acting_every", "replan_every", "plan_delay", "env", "agent", "worker", "critic", "hops",
                     "lam", "seed", "cycles", "episodes", "updates_per_cycle", "batch_size", "eval_episodes"}
 SCHEDULE = ["--cycles", "2", "--episodes", "2", "--updates", "4", "--batch-size", "64", "--eval-episodes", "4",
-            "--epochs", "2", "--precision", "fp32", "--threads", "1", "--seed", "3", "--vector", "sync",
+            "--epochs", "2", "--threads", "1", "--seed", "3", "--vector", "sync",
             "--hidden", "64"]
 MAZE = "PointMaze_Medium_Diverse_GR-v3"
 RUNS = {"flat_small": ["--env", "FetchPush-v4", "--agent", "flat"],
@@ -57,11 +58,12 @@ def sha256_12(path: str) -> str:
         return hashlib.sha256(f.read()).hexdigest()[:12]
 
 
-def train(script: str, name: str, folder: str) -> subprocess.Popen:
+def train(script: str, name: str, folder: str, precision: str) -> subprocess.Popen:
     help_text = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True, cwd=folder).stdout
     every_epoch = ["--flat-acting-every", "1"] if "--flat-acting-every" in help_text else []
     log = os.path.join(folder, f"{name}-{sha256_12(script)}.csv")
-    return subprocess.Popen([sys.executable, script, *RUNS[name], *SCHEDULE, *every_epoch, "--log", log],
+    return subprocess.Popen([sys.executable, script, *RUNS[name], *SCHEDULE, "--precision", precision, *every_epoch,
+                             "--log", log],
                             cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
@@ -85,13 +87,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("old", help="an mhrl.py, or a git revision of this repository")
     parser.add_argument("new", help="an mhrl.py, or a git revision of this repository")
+    parser.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="of every run's products")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
         scripts = [source_of(args.old, folder), source_of(args.new, folder)]
         hashes = [sha256_12(s) for s in scripts]
         same = True
         for name in RUNS:  # the two versions side by side, one core each
-            runs = [train(script, name, folder) for script in scripts]
+            runs = [train(script, name, folder, args.precision) for script in scripts]
             for run, script in zip(runs, scripts):
                 if run.wait() != 0:
                     raise SystemExit(f"equivalence.py: {name} failed under {script}: "
@@ -102,7 +105,8 @@ def main() -> int:
     if not same:
         return 1
     print(f"\nthe same numbers: add this line to results/equivalences.txt\n"
-          f"{hashes[0]} {hashes[1]} python results/equivalence.py {args.old} {args.new}")
+          f"{hashes[0]} {hashes[1]} python results/equivalence.py "
+          f"{'--precision bf16 ' if args.precision == 'bf16' else ''}{args.old} {args.new}")
     return 0
 
 
