@@ -110,18 +110,25 @@ class Settings:
                              "invocation (the log's wall_seconds), checkpoint and log written (0: no limit; "
                              "--resume trains on)")
     precision: str = setting("auto", "bf16: hidden layers' matrix products in bf16, heads, losses, optimiser in fp32; "
-                             "auto: bf16 where the CPU has AMX-BF16, else fp32", ["auto", "fp32", "bf16"])
+                             "auto: bf16 where the CPU has bf16 products that pay for the batch (AMX-BF16; "
+                             "AVX512-BF16 from batch 256), else fp32", ["auto", "fp32", "bf16"])
     vector: str = setting("sync", "sync: every env in this process; async: Gymnasium's AsyncVectorEnv, a process "
                           "per env", ["sync", "async"])
     log: str = setting("", "CSV file that gets one row per epoch (a fresh run refuses one that holds rows; "
                        "a resume continues its run's own log)")
     save: str = setting("", "checkpoint rewritten atomically after every epoch (a fresh run refuses an existing "
                         "one; a resume saves to the checkpoint it resumes)")
+    save_agent: str = setting("", "agent file rewritten after every epoch: the trained agent without replay buffer "
+                              "or optimisers (~2 MB), for --eval, --video and --export-worker")
     overwrite: bool = setting(False, "let this run replace a --log or --save that holds another run's rows or "
                               "checkpoint (never one that a running run holds)")
-    eval: str = setting("", "evaluate this checkpoint, print its success rate and exit")
+    eval: str = setting("", "evaluate this checkpoint or agent file, print its success rate and exit")
+    video: str = setting("", "with --eval: render its episodes off-screen to this .mp4 or .gif, the goal (red) and "
+                         "a hierarchy's subgoal (blue) marked; --eval-episodes defaults to 3 here (needs imageio, "
+                         "and imageio-ffmpeg for .mp4: results/requirements.txt)")
     resume: str = setting("", "continue the run saved in this checkpoint")
-    export_worker: tuple = setting((), "CKPT OUT: write the worker of checkpoint CKPT alone to the ONNX file OUT, "
+    export_agent: tuple = setting((), "CKPT OUT: write the agent file OUT of checkpoint CKPT (as --save-agent)")
+    export_worker: tuple = setting((), "CKPT OUT: write the worker of checkpoint or agent file CKPT alone to the ONNX file OUT, "
                                    "normalisers folded in (raw observation and goal in, raw action out), and check "
                                    "it in onnxruntime; needs onnx, onnxscript, onnxruntime (results/requirements.txt)")
 
@@ -747,18 +754,23 @@ class Agent:
                 p_target.mul_(self.s.rho).add_(p, alpha=1.0 - self.s.rho)
 
     # --- What a checkpoint holds -------------------------------------------------------------------
-    NETWORKS = ["critic", "worker", "planner", "decoder", "critic_target", "worker_target"]
+    ACTING_NETWORKS = ["critic", "worker", "planner", "decoder"]  # what acting (Alg. 3) reads
+    NETWORKS = ACTING_NETWORKS + ["critic_target", "worker_target"]
 
     def state_dict(self, with_training_state: bool = True) -> dict:
-        state = {"networks": {n: getattr(self, n).state_dict() for n in self.NETWORKS},
+        """Everything, or (with_training_state=False) what acting needs: no targets, no optimisers."""
+        names = self.NETWORKS if with_training_state else self.ACTING_NETWORKS
+        state = {"networks": {n: getattr(self, n).state_dict() for n in names},
                  "normalisers": {"state": self.state_norm.state_dict(), "goal": self.goal_norm.state_dict()}}
         if with_training_state:
             state["optimisers"] = {n: o.state_dict() for n, o in self.optimisers.items()}
         return state
 
     def load_state_dict(self, state: dict) -> None:
+        """A state without targets (an agent file) sets each target to its network."""
         for name in self.NETWORKS:
-            getattr(self, name).load_state_dict(state["networks"][name])
+            saved = state["networks"].get(name) or state["networks"][name.removesuffix("_target")]
+            getattr(self, name).load_state_dict(saved)
         self.state_norm.load_state_dict(state["normalisers"]["state"])
         self.goal_norm.load_state_dict(state["normalisers"]["goal"])
         if "optimisers" in state:
@@ -1211,8 +1223,12 @@ def run(trainer: Trainer) -> None:
 
     def after_epoch(row: dict) -> bool:
         progress.epoch_done(row)
-        if s.save:
-            write_atomically(s.save, "checkpoint", lambda f: torch.save(trainer.state_dict(), f), "wb")
+        if s.save or s.save_agent:
+            state = trainer.state_dict()
+            if s.save:
+                write_atomically(s.save, "checkpoint", lambda f: torch.save(state, f), "wb")
+            if s.save_agent:
+                write_atomically(s.save_agent, "agent file", lambda f: torch.save(agent_file_of(state), f), "wb")
         if s.log:
             write_csv(s.log, trainer.log_rows)
         return progress.out_of_time()
@@ -1236,6 +1252,8 @@ def run(trainer: Trainer) -> None:
 # Checkpoints and logs: provenance, atomic writes, and one check of what a checkpoint holds.
 # ==================================================================================================
 CHECKPOINT_FORMAT, CHECKPOINT_VERSION = "mhrl-checkpoint", 1
+AGENT_FORMAT, AGENT_VERSION = "mhrl-agent", 1  # a checkpoint without what only training needs
+VERSIONS = {CHECKPOINT_FORMAT: CHECKPOINT_VERSION, AGENT_FORMAT: AGENT_VERSION}
 
 
 def describe(error: BaseException) -> str:
@@ -1334,18 +1352,20 @@ def settings_from_checkpoint(state: dict) -> Settings:
 
 
 def load_checkpoint(path: str) -> dict:
-    """A checkpoint, its format, version and settings checked (its tensors: by `restore`)."""
+    """A checkpoint or an agent file, its format, version and settings checked (its tensors: by `restore`)."""
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint '{path}' does not exist")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # noqa: BLE001
-        raise UsageError(f"cannot read checkpoint '{path}' ({type(error).__name__}); is it a file --save wrote?")
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise UsageError(f"'{path}' is not an mhrl checkpoint")
-    if state.get("version") != CHECKPOINT_VERSION:
-        raise UsageError(f"'{path}' is an mhrl checkpoint of version {state.get('version')}; "
-                         f"this mhrl.py reads version {CHECKPOINT_VERSION}")
+        raise UsageError(f"cannot read checkpoint '{path}' ({type(error).__name__}); "
+                         "is it a file --save or --save-agent wrote?")
+    if not isinstance(state, dict) or state.get("format") not in VERSIONS:
+        raise UsageError(f"'{path}' is not an mhrl checkpoint or agent file")
+    kind = "checkpoint" if state["format"] == CHECKPOINT_FORMAT else "agent file"
+    if state.get("version") != VERSIONS[state["format"]]:
+        raise UsageError(f"'{path}' is an mhrl {kind} of version {state.get('version')}; "
+                         f"this mhrl.py reads version {VERSIONS[state['format']]}")
     problem = mismatch(state, {"settings": {}, "agent": {}, "training": {}})
     if problem:
         raise UsageError(f"checkpoint '{path}' is damaged: {problem}")
@@ -1357,8 +1377,8 @@ def load_checkpoint(path: str) -> dict:
 
 
 def restore(trainer: Trainer, state: dict, path: str, training: bool = True) -> None:
-    """Load a checkpoint into a trainer built from its settings: networks and normalisers, and for a
-    resume (training=True) optimisers, buffer, counters, log rows and random states too."""
+    """Load a checkpoint (or, training=False, an agent file) into a trainer built from its settings:
+    networks and normalisers, and for a resume optimisers, buffer, counters, log rows and random states too."""
     expected = {"agent": trainer.agent.state_dict(with_training_state=training),
                 "training": trainer.state_dict()["training"] if training else {"epoch": 0}}
     problem = mismatch(state, expected)
@@ -1461,13 +1481,14 @@ def claim_run_files(s: Settings, state: Optional[dict], held: contextlib.ExitSta
     the checkpoint it resumes and a log that holds its rows. --overwrite lifts the second rule, never
     the lock. Returns the settings with both paths made absolute, as the checkpoint records them."""
     paths = {}
-    for flag, path in (("--save", s.save), ("--log", s.log)):
+    for flag, path in (("--save", s.save), ("--log", s.log), ("--save-agent", s.save_agent)):
         if path:
             path, folder = os.path.abspath(path), os.path.dirname(os.path.abspath(path))
             if os.path.isdir(path):
                 raise UsageError(f"{flag} '{path}' is a folder; give a file name")
             if path in paths.values():
-                raise UsageError(f"--log and --save are the same file '{path}'")
+                raise UsageError(f"{' and '.join(f for f, p in paths.items() if p == path)} and {flag} are the same "
+                                 f"file '{path}'")
             try:
                 os.makedirs(folder, exist_ok=True)
             except OSError as error:
@@ -1475,21 +1496,25 @@ def claim_run_files(s: Settings, state: Optional[dict], held: contextlib.ExitSta
                 raise UsageError(f"{flag} '{path}': cannot create its folder '{folder}' ({why})") from None
             hold_lock(path, flag, held)
             paths[flag] = path
-    save, log = paths.get("--save", ""), paths.get("--log", "")
+    save, log, save_agent = paths.get("--save", ""), paths.get("--log", ""), paths.get("--save-agent", "")
     if not s.overwrite and save and os.path.exists(save) and os.path.getsize(save) \
             and not (state and same_file(save, s.resume)):
         raise UsageError(f"--save '{save}' already exists (another run's checkpoint?); choose another file, "
                          "resume it with --resume, or give --overwrite to replace it")
+    if not s.overwrite and save_agent and os.path.exists(save_agent) and os.path.getsize(save_agent) \
+            and not (state and same_file(save_agent, state["settings"].get("save_agent", ""))):
+        raise UsageError(f"--save-agent '{save_agent}' already exists (another run's agent?); choose another file, "
+                         "or give --overwrite to replace it")
     if not s.overwrite and log and not log_holds_rows_of(log, state["training"]["log_rows"] if state else []):
         raise UsageError(f"--log '{log}' already holds rows of another run; choose another file, "
                          "or give --overwrite to replace it")
-    return dataclasses.replace(s, save=save, log=log)
+    return dataclasses.replace(s, save=save, log=log, save_agent=save_agent)
 
 
 # What a resume may change. The invocation's own settings come from the command line (their defaults
 # if not given), never from the checkpoint; the others keep the run's unless given.
 INVOCATION_SETTINGS = {"threads", "vector", "overwrite", "minutes"}
-RESUME_MAY_CHANGE = INVOCATION_SETTINGS | {"epochs", "log", "save", "resume", "precision"}
+RESUME_MAY_CHANGE = INVOCATION_SETTINGS | {"epochs", "log", "save", "save_agent", "resume", "precision"}
 
 
 def resumed_settings(asked: Settings, given: set[str], state: dict) -> Settings:
@@ -1508,7 +1533,7 @@ def resumed_settings(asked: Settings, given: set[str], state: dict) -> Settings:
                          "own, or --overwrite to rewrite that one from the checkpoint")
     return dataclasses.replace(saved, resume=asked.resume, save=asked.save if "save" in given else asked.resume,
                                **{n: getattr(asked if n in given else saved, n)
-                                  for n in ("log", "epochs", "precision")},
+                                  for n in ("log", "epochs", "precision", "save_agent")},
                                **{n: getattr(asked, n) for n in INVOCATION_SETTINGS})
 
 
@@ -1606,9 +1631,14 @@ def main(argv: Optional[list[str]] = None) -> int:
             torch.set_num_threads(update_threads(settings))
             if settings.export_worker:
                 return export_worker(*settings.export_worker)
+            if settings.export_agent:
+                return export_agent(*settings.export_agent)
             if settings.eval:
                 return evaluate_checkpoint(settings, given)
             state = load_checkpoint(settings.resume) if settings.resume else None
+            if state is not None and state["format"] == AGENT_FORMAT:
+                raise UsageError(f"'{settings.resume}' is an agent file, without the replay buffer and optimisers "
+                                 "that a resume needs: resume its run's checkpoint")
             if state is not None:
                 settings = resumed_settings(settings, given, state)
             settings = claim_run_files(settings, state, held)
@@ -1650,11 +1680,12 @@ def main(argv: Optional[list[str]] = None) -> int:
 
 
 EVAL_TAKES = {"eval", "eval_episodes", "seed", "episodes", "vector", "threads", "precision", "replan_every",
-              "plan_delay"}
+              "plan_delay", "video"}
 
 
 def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
-    """--eval: the checkpoint's agent, as saved, on deterministic episodes of --seed."""
+    """--eval: the agent of a checkpoint or agent file, as saved, on deterministic episodes of --seed;
+    with --video, a few of them rendered."""
     state = load_checkpoint(settings.eval)
     saved = settings_from_checkpoint(state)
     conflicting = sorted(n for n in given - EVAL_TAKES if getattr(settings, n) != getattr(saved, n))
@@ -1662,22 +1693,154 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
         name, takes = conflicting[0], ", ".join("--" + n.replace("_", "-") for n in sorted(EVAL_TAKES - {"eval"}))
         raise UsageError(f"--{name.replace('_', '-')} {getattr(settings, name)} differs from the checkpoint's "
                          f"{getattr(saved, name)}: --eval evaluates the checkpoint as saved (it takes {takes})")
-    trainer = load_trained(settings.eval, state, eval_episodes=settings.eval_episodes, seed=settings.seed,
-                           **{n: getattr(settings, n) for n in EVAL_TAKES - {"eval", "eval_episodes", "seed"}
+    if settings.video:
+        choose_offscreen_gl()  # before the env that renders is made
+    episodes = settings.eval_episodes if "eval_episodes" in given or not settings.video else 3
+    trainer = load_trained(settings.eval, state, eval_episodes=episodes, seed=settings.seed,
+                           **{n: getattr(settings, n) for n in EVAL_TAKES - {"eval", "eval_episodes", "seed", "video"}
                               if n in given})
-    s = trainer.s
+    s, rng = trainer.s, np.random.default_rng([settings.seed, 2])
     try:
-        trainer.open_envs()
-        success = evaluate(trainer.agent, trainer.eval_envs, trainer.info, s.eval_episodes,
-                           np.random.default_rng([s.seed, 2]))
+        if settings.video:
+            success = record_video(trainer, settings.video, s.eval_episodes, rng)
+        else:
+            trainer.open_envs()
+            success = evaluate(trainer.agent, trainer.eval_envs, trainer.info, s.eval_episodes, rng)
     finally:
         trainer.close()
     every = "at every step" if s.replan_every == 1 else f"every {s.replan_every} steps"
     late = f", {s.plan_delay} step{'s' * (s.plan_delay != 1)} late" if s.plan_delay else ""
     planning = f", a plan {every}{late}" if (s.replan_every, s.plan_delay) != (1, 0) else ""  # Alg. 3: not said
     print(f"{s.env} {s.agent} agent, {s.worker} worker, epoch {trainer.epoch}: "
-          f"success rate {success:.3f} over {s.eval_episodes} episodes{planning}")
+          f"success rate {success:.3f} over {s.eval_episodes} episodes{planning}, {s.precision} products"
+          + (f"; video: {settings.video}" if settings.video else ""))
     return 0
+
+
+# ==================================================================================================
+# Agent files: a trained agent without what only training needs, small enough to share and commit.
+# ==================================================================================================
+def agent_file_of(state: dict) -> dict:
+    """The agent file of a checkpoint's state: the networks acting needs, the normalisers, the
+    settings (without the run's file paths), the env facts, the provenance of the code that trained
+    it and its log rows. No replay buffer, optimisers or target networks: ~2 MB."""
+    paths = {"save": "", "log": "", "save_agent": "", "resume": "", "eval": ""}
+    return {"format": AGENT_FORMAT, "version": AGENT_VERSION, "provenance": state["provenance"],
+            "settings": state["settings"] | paths, "env_info": state["env_info"],
+            "agent": {"networks": {n: state["agent"]["networks"][n] for n in Agent.ACTING_NETWORKS},
+                      "normalisers": state["agent"]["normalisers"]},
+            "training": {k: state["training"][k] for k in ("epoch", "env_steps", "updates", "log_rows")}}
+
+
+def export_agent(checkpoint: str, out: str) -> int:
+    """--export-agent CKPT OUT: the agent file of a checkpoint, checked to load as the checkpoint does."""
+    state = load_checkpoint(checkpoint)
+    load_trained(checkpoint, state).close()  # the checkpoint fits its settings
+    write_atomically(out, "agent file", lambda f: torch.save(agent_file_of(state), f), "wb")
+    print(f"{out}: the {state['settings']['agent']} agent of {checkpoint} at epoch {state['training']['epoch']}, "
+          f"{os.path.getsize(out) / 1e6:.1f} MB")
+    return 0
+
+
+# ==================================================================================================
+# Video: evaluation episodes rendered off-screen, the goal and the subgoal the worker acts on marked.
+# ==================================================================================================
+GOAL_RGBA, SUBGOAL_RGBA = np.array([0.9, 0.1, 0.1, 0.6]), np.array([0.1, 0.3, 1.0, 0.8])
+
+
+def choose_offscreen_gl() -> None:
+    """MUJOCO_GL as the user set it; else, on Linux without a display, EGL, or OSMesa where EGL is
+    missing (elsewhere Gymnasium's default, GLFW)."""
+    if os.environ.get("MUJOCO_GL") or not sys.platform.startswith("linux") or os.environ.get("DISPLAY"):
+        return
+    import importlib
+    for backend in ("egl", "osmesa"):
+        with contextlib.suppress(Exception):
+            importlib.import_module(f"mujoco.{backend}").GLContext(8, 8).free()
+            os.environ["MUJOCO_GL"] = backend
+            return
+    raise UsageError("--video: no off-screen OpenGL here; install EGL (e.g. apt install libegl1) or OSMesa "
+                     "(apt install libosmesa6), or set MUJOCO_GL")
+
+
+def goal_marker(env_id: str, goal: np.ndarray, rgba: np.ndarray) -> dict:
+    """A goal (or a decoded subgoal) in the env's goal coordinates as a MuJoCo marker: Fetch's object
+    position, PointMaze's (x, y), the Hand's object pose (position and quaternion) as an egg-sized
+    ellipsoid."""
+    import mujoco
+    if env_id.startswith("PointMaze"):
+        return {"pos": np.array([goal[0], goal[1], 0.2]), "size": np.full(3, 0.15), "rgba": rgba,
+                "type": mujoco.mjtGeom.mjGEOM_SPHERE, "label": ""}
+    if env_id.startswith("HandManipulate"):
+        rotation = np.zeros(9)
+        mujoco.mju_quat2Mat(rotation, goal[3:7] / max(np.linalg.norm(goal[3:7]), 1e-8))
+        return {"pos": goal[:3].copy(), "size": np.array([0.03, 0.03, 0.04]), "mat": rotation, "rgba": rgba,
+                "type": mujoco.mjtGeom.mjGEOM_ELLIPSOID, "label": ""}
+    return {"pos": goal[:3].copy(), "size": np.full(3, 0.025), "rgba": rgba,
+            "type": mujoco.mjtGeom.mjGEOM_SPHERE, "label": ""}
+
+
+class Filming:
+    """The agent, acting as it does, with a frame of env 0 taken before each of its actions: the
+    final goal and, for a hierarchy, the subgoal the worker is acting on (the one held, with
+    --replan-every) as markers. The frames and each frame's markers are kept."""
+
+    def __init__(self, agent: Agent, env):
+        self.agent, self.env, self.frames, self.markers = agent, env, [], []
+        unwrapped = env.unwrapped
+        self.renderer = getattr(unwrapped, "mujoco_renderer", None) or unwrapped.point_env.mujoco_renderer
+
+    def __getattr__(self, name):
+        return getattr(self.agent, name)
+
+    def act(self, raw_state, raw_goal, rng=None, subgoal=None):
+        agent = self.agent
+        if agent.hierarchical and subgoal is None:
+            subgoal = agent.plan(raw_state, raw_goal)
+        markers = [goal_marker(agent.info.env_id, raw_goal[0], GOAL_RGBA)]
+        if agent.hierarchical:
+            markers.append(goal_marker(agent.info.env_id, agent.goal_norm.denormalise(subgoal)[0].numpy(),
+                                       SUBGOAL_RGBA))
+        viewer = self.renderer._get_viewer(render_mode="rgb_array")
+        for marker in markers:
+            viewer.add_marker(**marker)
+        self.frames.append(self.env.render())
+        self.markers.append(markers)
+        return agent.act(raw_state, raw_goal, rng, subgoal)
+
+
+def record_video(trainer: Trainer, path: str, n_episodes: int, rng: np.random.Generator) -> float:
+    """--eval --video: n_episodes deterministic episodes, one after another in one rendered env, as
+    evaluate plays them; written as .mp4 (full size) or .gif (half size). Returns their success rate."""
+    if not path.lower().endswith((".mp4", ".gif")):
+        raise UsageError(f"--video '{path}' must end in .mp4 or .gif")
+    try:
+        import imageio.v2 as imageio
+        if path.lower().endswith(".mp4"):
+            import imageio_ffmpeg  # noqa: F401
+    except ImportError as error:
+        raise UsageError(f"--video needs {error.name}: pip install -r results/requirements.txt") from None
+    gym = import_gymnasium()
+    env = gym.make(trainer.info.env_id, render_mode="rgb_array")
+    envs = gym.vector.SyncVectorEnv([lambda: env], autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    try:
+        filming = Filming(trainer.agent, env)
+        success = evaluate(filming, envs, trainer.info, n_episodes, rng)
+    except UsageError:
+        raise
+    except Exception as error:  # noqa: BLE001 - a GL context that fails only when first used
+        raise UsageError(f"--video: rendering failed ({describe(error)}); try MUJOCO_GL=egl or osmesa") from None
+    finally:
+        close_envs(envs)
+    frames = filming.frames if path.lower().endswith(".mp4") else [f[::2, ::2] for f in filming.frames]
+    try:
+        if path.lower().endswith(".mp4"):
+            imageio.mimwrite(path, frames, fps=25, macro_block_size=1)
+        else:
+            imageio.mimwrite(path, frames, duration=40, loop=0)
+    except OSError as error:
+        raise UsageError(f"cannot write '{path}' ({describe(error)})") from None
+    return success
 
 
 # ==================================================================================================

@@ -27,6 +27,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 
 import numpy as np
 import pytest
@@ -2137,6 +2138,160 @@ def test_a_damaged_checkpoint_gives_one_line_error_and_exit_code_2(tmp_path, cap
     line = one_error_line(err)
     assert rc == 2 and line.startswith("mhrl.py: error: ") and "damaged.pt" in line and message in line, err
     assert not (tmp_path / "damaged.csv").exists()
+
+
+# ==================================================================================================
+# Agent files and video
+# ==================================================================================================
+def states_and_goals(trainer, n=8):
+    """n real (observation, desired goal) pairs of the trainer's env, from resets of seeds 0..n-1."""
+    observations = [trainer.env.reset(seed=seed)[0] for seed in range(n)]
+    return tuple(np.stack([o[k] for o in observations]).astype(np.float32) for k in ("observation", "desired_goal"))
+
+
+def test_an_agent_file_is_small_loads_with_weights_only_and_acts_exactly_as_its_checkpoint(tmp_path, capsys,
+                                                                                         finished_run):
+    checkpoint = str(finished_run[0])
+    rc, out, _ = run_main(capsys, ["--export-agent", checkpoint, str(tmp_path / "agent.pt")])
+    assert rc == 0 and "agent.pt" in out
+    saved = torch.load(tmp_path / "agent.pt", weights_only=True)
+    assert saved["format"] == "mhrl-agent" and set(saved["training"]) == {"epoch", "env_steps", "updates", "log_rows"}
+    assert set(saved["agent"]) == {"networks", "normalisers"}  # no optimisers, and below no targets
+    assert set(saved["agent"]["networks"]) == {"critic", "worker", "planner", "decoder"}
+    assert saved["settings"]["save"] == saved["settings"]["log"] == ""  # not the training machine's paths
+    assert saved["provenance"] == torch.load(checkpoint, weights_only=True)["provenance"]  # the code that trained it
+    from_checkpoint, from_agent = mhrl.load_trained(checkpoint), mhrl.load_trained(str(tmp_path / "agent.pt"))
+    try:
+        state, goal = states_and_goals(from_checkpoint)
+        assert torch.equal(from_checkpoint.agent.plan(state, goal), from_agent.agent.plan(state, goal))
+        assert np.array_equal(from_checkpoint.agent.act(state, goal), from_agent.agent.act(state, goal))
+        assert from_agent.epoch == from_checkpoint.epoch == 1
+    finally:
+        from_checkpoint.close(), from_agent.close()
+    lines = [run_main(capsys, ["--eval", path, "--eval-episodes", "4", "--threads", "1"])[1]
+             for path in (checkpoint, str(tmp_path / "agent.pt"))]
+    assert lines[0] == lines[1] and "success rate" in lines[0]
+    # At the authors' widths (256) a hierarchy's agent file stays under 3 MB; its checkpoint does not.
+    s, _ = mhrl.parse_args(["--env", "FetchPush-v4", "--precision", "fp32"])
+    trainer = mhrl.Trainer(s)
+    try:
+        agent_file, full = io.BytesIO(), io.BytesIO()
+        torch.save(mhrl.agent_file_of(trainer.state_dict()), agent_file)
+        torch.save(trainer.agent.state_dict(), full)
+    finally:
+        trainer.close()
+    assert len(agent_file.getvalue()) < 3e6 < len(full.getvalue())
+
+
+def test_a_run_writes_its_agent_file_each_epoch_as_the_export_of_its_checkpoint_and_guards_it(tmp_path, capsys):
+    run = ["--env", "PointMaze_Medium_Diverse_GR-v3", *TINY, "--precision", "fp32", "--epochs", "1"]
+    paths = [str(tmp_path / name) for name in ("run.pt", "agent.pt", "export.pt")]
+    assert run_main(capsys, [*run, "--save", paths[0], "--save-agent", paths[1]])[0] == 0
+    assert run_main(capsys, ["--export-agent", paths[0], paths[2]])[0] == 0
+    written, exported = (torch.load(p, weights_only=True) for p in paths[1:])
+    for network in written["agent"]["networks"]:
+        for key, value in written["agent"]["networks"][network].items():
+            assert torch.equal(value, exported["agent"]["networks"][network][key]), (network, key)
+    assert written["training"] == exported["training"] and written["settings"] == exported["settings"]
+    # A resume rewrites its own agent file; a fresh run refuses one that exists, and one that is its --save.
+    assert run_main(capsys, ["--resume", paths[0], "--epochs", "2"])[0] == 0
+    assert torch.load(paths[1], weights_only=True)["training"]["epoch"] == 2
+    rc, _, err = run_main(capsys, [*run, "--save-agent", paths[1]])
+    assert rc == 2 and "--save-agent" in one_error_line(err) and "already exists" in err
+    rc, _, err = run_main(capsys, [*run, "--save", str(tmp_path / "same.pt"), "--save-agent", str(tmp_path / "same.pt")])
+    assert rc == 2 and "same file" in one_error_line(err)
+
+
+BAD_AGENT_FILES = [  # (what to write, the flag, words the one-line refusal must hold)
+    (lambda agent: {"weights": torch.zeros(3)}, "--eval", "not an mhrl checkpoint or agent file"),
+    (lambda agent: b"\x80not a torch file", "--eval", "cannot read"),
+    (lambda agent: agent | {"version": 99}, "--eval", "agent file of version 99"),
+    (lambda agent: change("agent", "networks", "planner", drop=True)(agent) or agent, "--eval", "planner"),
+    (lambda agent: change("agent", "normalisers", drop=True)(agent) or agent, "--export-worker", "normalisers"),
+    (lambda agent: agent, "--resume", "is an agent file"),
+]
+
+
+@pytest.mark.parametrize("write, flag, message", BAD_AGENT_FILES, ids=[m for _, _, m in BAD_AGENT_FILES])
+def test_a_damaged_or_foreign_agent_file_is_refused_with_one_line(tmp_path, capsys, finished_run, write, flag,
+                                                                  message):
+    assert mhrl.main(["--export-agent", str(finished_run[0]), str(tmp_path / "agent.pt")]) == 0
+    capsys.readouterr()
+    content = write(torch.load(tmp_path / "agent.pt", weights_only=True))
+    if isinstance(content, bytes):
+        (tmp_path / "bad.pt").write_bytes(content)
+    else:
+        torch.save(content, tmp_path / "bad.pt")
+    more = {"--eval": ["--eval-episodes", "2"], "--export-worker": [str(tmp_path / "w.onnx")],
+            "--resume": ["--epochs", "2", "--log", str(tmp_path / "r.csv")]}[flag]
+    args = [flag, str(tmp_path / "bad.pt"), *more, "--threads", "1"] if flag != "--export-worker" else \
+        [flag, str(tmp_path / "bad.pt"), *more]
+    if flag == "--export-worker":
+        pytest.importorskip("onnxruntime")
+    rc, _, err = run_main(capsys, args)
+    line = one_error_line(err)
+    assert rc == 2 and "bad.pt" in line and message in line, err
+
+
+class RecordingViewer:
+    def __init__(self):
+        self.added = []
+
+    def add_marker(self, **marker):
+        self.added.append(marker)
+
+
+class StubRenderedEnv:
+    """What Filming touches of a rendered env: its renderer's viewer and render()."""
+    def __init__(self):
+        self.viewer = RecordingViewer()
+        self.unwrapped = types.SimpleNamespace(mujoco_renderer=types.SimpleNamespace(
+            _get_viewer=lambda render_mode: self.viewer))
+
+    def render(self):
+        return np.zeros((4, 4, 3), np.uint8)
+
+
+def test_the_subgoal_marker_is_at_the_decoded_subgoals_coordinates_and_shows_the_one_held(tmp_path, finished_run):
+    trainer = mhrl.load_trained(str(finished_run[0]))
+    try:
+        agent, env = trainer.agent, StubRenderedEnv()
+        filming = mhrl.Filming(agent, env)
+        state, goal = states_and_goals(trainer, 1)
+        action = filming.act(state, goal)
+        assert np.array_equal(action, agent.act(state, goal))  # filming changes no action
+        goal_marker, subgoal_marker = env.viewer.added
+        decoded = agent.goal_norm.denormalise(agent.plan(state, goal))[0].numpy()  # env units (metres)
+        assert np.allclose(subgoal_marker["pos"], decoded[:3]) and np.allclose(goal_marker["pos"], goal[0, :3])
+        assert not np.allclose(decoded[:3], goal[0, :3])  # so the two could not be confused
+        assert not np.array_equal(subgoal_marker["rgba"], goal_marker["rgba"])
+        # With --replan-every K the worker acts on a subgoal planned earlier: the marker shows that one.
+        held = agent.plan(*states_and_goals(trainer, 2))[1:]
+        filming.act(state, goal, subgoal=held)
+        assert np.allclose(env.viewer.added[3]["pos"], agent.goal_norm.denormalise(held)[0, :3].numpy())
+        assert len(filming.frames) == 2
+    finally:
+        trainer.close()
+    maze = mhrl.goal_marker("PointMaze_Medium_Diverse_GR-v3", np.array([1.5, -2.0]), mhrl.SUBGOAL_RGBA)
+    assert maze["pos"][:2].tolist() == [1.5, -2.0]
+    hand = mhrl.goal_marker("HandManipulateEggRotate-v1", np.array([1.0, 0.9, 0.2, 1.0, 0.0, 0.0, 0.0]),
+                            mhrl.SUBGOAL_RGBA)
+    assert np.allclose(hand["mat"], np.eye(3).ravel()) and hand["pos"].tolist() == [1.0, 0.9, 0.2]
+
+
+def test_a_one_episode_video_renders_a_frame_per_step_or_is_skipped_with_why(tmp_path, capsys, finished_run):
+    pytest.importorskip("imageio")
+    import imageio.v2 as imageio
+    rc, out, err = run_main(capsys, ["--eval", str(finished_run[0]), "--video", str(tmp_path / "episode.gif"),
+                                     "--eval-episodes", "1", "--threads", "1"])
+    if rc == 2 and "OpenGL" in err or "rendering failed" in err:
+        pytest.skip(one_error_line(err))
+    assert rc == 0 and "over 1 episodes" in out, err
+    frames = imageio.mimread(tmp_path / "episode.gif")
+    assert len(frames) == 50 and frames[0].shape == (240, 240, 3)  # FetchPush: 50 steps, half of 480 x 480
+    assert len({frame.tobytes() for frame in frames}) > 1  # the arm moves
+    rc, _, err = run_main(capsys, ["--eval", str(finished_run[0]), "--video", str(tmp_path / "episode.avi")])
+    assert rc == 2 and ".mp4 or .gif" in one_error_line(err)
 
 
 # ==================================================================================================

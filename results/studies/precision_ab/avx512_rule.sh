@@ -15,3 +15,7 @@ echo "\$ python results/speed.py --epoch PointMaze_Medium_Diverse_GR-v3 --thread
 python results/speed.py --epoch PointMaze_Medium_Diverse_GR-v3 --threads 2 -- --preset laptop
 echo "\$ python results/speed.py --epoch FetchPush-v4 --threads 2"
 python results/speed.py --epoch FetchPush-v4 --threads 2
+for b in 64 128; do
+  echo "\$ python results/speed.py --threads 2 --batch-size $b | tail -3"
+  python results/speed.py --threads 2 --batch-size $b | tail -3
+done

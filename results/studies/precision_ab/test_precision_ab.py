@@ -1,10 +1,11 @@
 """precision_ab.py on made-up logs: it compares fp32 and bf16 runs of one code only, and marks
-logs older than the provenance column (results/README.md, "Provenance")."""
+logs older than the provenance column (results/README.md, "Provenance"); bf16_rounding.py on this CPU."""
 from __future__ import annotations
 
 import os
 import sys
 
+import numpy as np
 import pytest
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -12,6 +13,7 @@ RESULTS = os.path.dirname(os.path.dirname(HERE))
 sys.path[:0] = [HERE, RESULTS, os.path.dirname(RESULTS)]
 import jobs  # noqa: E402
 import mhrl  # noqa: E402  (its write_csv writes the logs, as a run does)
+import bf16_rounding  # noqa: E402
 import precision_ab  # noqa: E402
 import stats  # noqa: E402
 from test_stats import equivalences  # noqa: E402  (an equivalences file of made-up hash pairs)
@@ -78,3 +80,15 @@ def test_logs_older_than_the_provenance_column_are_compared_and_their_verdicts_m
     for task in precision_ab.TASKS:
         assert [row.split(" | ")[5] for row in rows_of(printed, task)] == ["holds †", "holds †"]
     assert printed.count(stats.UNRECORDED_NOTE) == 1 and printed.endswith(f"\n\n{stats.UNRECORDED_NOTE}\n")
+
+
+def test_this_cpus_bf16_products_are_the_exact_products_rounded_once_up_to_fp32_accumulation():
+    """mhrl's bf16 products here (AMX, AVX512-BF16 or emulated) round as fp32-accumulating dot
+    products do; a product accumulated in bf16 would not pass, so the check can tell them apart."""
+    assert bf16_rounding.round_to_bf16(np.array([1 + 2 ** -8, 1 + 3 * 2 ** -8, 1 + 2 ** -8 * 1.01])).tolist() == \
+        [1.0, 1 + 4 * 2 ** -8, 1 + 2 ** -7]  # halves to even, else to nearest: bf16 keeps 8 significant bits
+    *products, contrast = bf16_rounding.measure()
+    for what, equal, largest, within in products:
+        assert within == 1.0, what
+        assert equal > 0.999, what
+    assert contrast[1] < 0.5 and contrast[3] < 0.5
