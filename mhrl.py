@@ -1746,6 +1746,11 @@ def export_agent(checkpoint: str, out: str) -> int:
 # Video: evaluation episodes rendered off-screen, the goal and the subgoal the worker acts on marked.
 # ==================================================================================================
 GOAL_RGBA, SUBGOAL_RGBA = np.array([0.9, 0.1, 0.1, 0.6]), np.array([0.1, 0.3, 1.0, 0.8])
+# Cameras (distance, azimuth, elevation, look-at point): Fetch's closer than the env's own, over the
+# table where the object moves; PointMaze Medium's from straight above. Others: the env's own.
+TABLE_CAMERA = (1.1, 160.0, -45.0, (1.3, 0.75, 0.42))
+VIDEO_CAMERAS = {"FetchPush": TABLE_CAMERA, "FetchPickAndPlace": TABLE_CAMERA,
+                 "PointMaze_Medium": (10.5, 90.0, -90.0, (0.0, 0.0, 0.0))}
 
 
 def choose_offscreen_gl() -> None:
@@ -1769,7 +1774,8 @@ def goal_marker(env_id: str, goal: np.ndarray, rgba: np.ndarray) -> dict:
     ellipsoid."""
     import mujoco
     if env_id.startswith("PointMaze"):
-        return {"pos": np.array([goal[0], goal[1], 0.2]), "size": np.full(3, 0.15), "rgba": rgba,
+        # Above the walls (0.4 high): a waypoint may be decoded inside one, and should still show.
+        return {"pos": np.array([goal[0], goal[1], 0.5]), "size": np.full(3, 0.15), "rgba": rgba,
                 "type": mujoco.mjtGeom.mjGEOM_SPHERE, "label": ""}
     if env_id.startswith("HandManipulate"):
         rotation = np.zeros(9)
@@ -1789,6 +1795,10 @@ class Filming:
         self.agent, self.env, self.frames, self.markers = agent, env, [], []
         unwrapped = env.unwrapped
         self.renderer = getattr(unwrapped, "mujoco_renderer", None) or unwrapped.point_env.mujoco_renderer
+        camera = next((c for prefix, c in VIDEO_CAMERAS.items() if agent.info.env_id.startswith(prefix)), None)
+        if camera:
+            view = self.renderer._get_viewer(render_mode="rgb_array").cam
+            (view.distance, view.azimuth, view.elevation), view.lookat[:] = camera[:3], camera[3]
 
     def __getattr__(self, name):
         return getattr(self.agent, name)

@@ -2235,7 +2235,7 @@ def test_a_damaged_or_foreign_agent_file_is_refused_with_one_line(tmp_path, caps
 
 class RecordingViewer:
     def __init__(self):
-        self.added = []
+        self.added, self.cam = [], types.SimpleNamespace(distance=0.0, azimuth=0.0, elevation=0.0, lookat=np.zeros(3))
 
     def add_marker(self, **marker):
         self.added.append(marker)
