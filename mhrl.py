@@ -16,7 +16,7 @@ facts, the networks (MRN critic, worker, planner, decoder), the replay buffer wi
 HER and triplets, the losses (Eqs. 2, 3, 4), the planner's objective (Eqs. 5-9), the agent with
 acting (Algorithms 2-3) and its update, and training (Algorithm 1). Below a labelled line comes
 what runs it: vector envs, precision, progress, checkpoints and logs, run files, presets, the
-command line and the worker's export. tutorial.md derives every equation beside the lines below
+command line, agent files, video and the worker's export. tutorial.md derives every equation beside the lines below
 that implement it; it also lists the authors' settings that the defaults come from.
 """
 from __future__ import annotations

@@ -95,6 +95,12 @@ def method_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
                                                         else len(LABELS), item[0])))
 
 
+def method_seeds(folder: str, method: str) -> list[int]:
+    """The seeds of method_logs(folder)[method], in its order (from the logs' names, seed<N>.csv)."""
+    paths = [p for p in sorted(glob.glob(os.path.join(folder, method, "seed*.csv"))) if finished_log(p)]
+    return [int(os.path.basename(p)[4:-4]) for p in paths]
+
+
 def experiment_logs(folder: str) -> dict[str, list[dict[str, np.ndarray]]]:
     """method_logs with every run cut to the epochs that every run of the experiment reached, so that
     all methods are scored at the same env steps (a Fig. 3 pilot ran longer than the seeds after it)."""
@@ -342,13 +348,25 @@ def budget(experiment: str) -> str:
     return f"{env}, {int(runs[0]['env_steps'][-1]) // 1000}k steps (`{experiment}`)"
 
 
+def paired_differences(experiment: str, x: str, y: str, x_scores: np.ndarray, y_scores: np.ndarray | None) -> str:
+    """X - Y seed by seed, for the seeds both have: runs of one seed are evaluated on the same
+    episodes (the evaluation's env seeds come from --seed), so a seed that fails in every method
+    shows as a difference near 0, not as a gap. '—' against chance."""
+    if y_scores is None:
+        return "—"
+    folder = os.path.join(RESULTS, experiment)
+    x_by_seed = dict(zip(method_seeds(folder, x), x_scores))
+    y_by_seed = dict(zip(method_seeds(folder, y), y_scores))
+    return ", ".join(f"{s}: {x_by_seed[s] - y_by_seed[s]:+.2f}" for s in sorted(x_by_seed.keys() & y_by_seed.keys()))
+
+
 def fmt(point: float, low: float, high: float) -> str:
     return f"{point:.3f} [{low:.3f}, {high:.3f}]"
 
 
 def claims_table(equivalences: str = EQUIVALENCES) -> list[str]:
-    lines = ["| claim (paper) | comparison (score) | X: IQM [95% CI] | Y: IQM [95% CI] | P(X > Y) [95% CI] | verdict |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| claim (paper) | comparison (score) | X: IQM [95% CI] | Y: IQM [95% CI] | X − Y per seed "
+             "| P(X > Y) [95% CI] | verdict |", "|---|---|---|---|---|---|---|"]
     for claim in CLAIMS:
         for i, c in enumerate(claim.comparisons):
             logs = experiment_logs(os.path.join(RESULTS, c.experiment))
@@ -360,18 +378,19 @@ def claims_table(equivalences: str = EQUIVALENCES) -> list[str]:
                         f"{label(m)}: {seeds[m]} seed{'s' * (seeds[m] != 1)} finished"
                         + (f" (a verdict needs {SEEDS_FOR_A_VERDICT})" if seeds[m] < SEEDS_FOR_A_VERDICT else "")
                         for k, m in enumerate((c.x, c.y))]
-                lines.append(f"{row} {have[0]} | {have[1]} | — | **pending** |")
+                lines.append(f"{row} {have[0]} | {have[1]} | — | — | **pending** |")
                 continue
             try:
                 marked = mark([run for m in seeds for run in logs[m]], equivalences)
             except DifferentCode as refusal:
-                lines.append(f"{row} — | — | — | **{refusal}** |")
+                lines.append(f"{row} — | — | — | — | **{refusal}** |")
                 continue
             _, x_scores, x = side(c.experiment, c.x, c.score)
             _, y_scores, y = side(c.experiment, c.y, c.score)
             p = (fmt(*improvement_probability(x_scores, y_scores, c.experiment, c.x, c.y, c.score))
                  if y_scores is not None else "—")
-            lines.append(f"{row} {fmt(*x)} | {fmt(*y)} | {p} | **{verdict(c.relation, x[1:], y[1:])}**{marked} |")
+            paired = paired_differences(c.experiment, c.x, c.y, x_scores, y_scores)
+            lines.append(f"{row} {fmt(*x)} | {fmt(*y)} | {paired} | {p} | **{verdict(c.relation, x[1:], y[1:])}**{marked} |")
     return with_note(lines)
 
 

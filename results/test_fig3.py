@@ -82,8 +82,10 @@ def test_one_comparison_has_one_interval_in_the_fig3_table_and_in_the_claims_tab
     assert claims_first == claims_last
     flat, reg0, _ = rows_of(table, "FetchPush")
     claim = next(line for line in claims_last if "(`fig3/fetchpush`): Hierarchy (λ=0) > Flat" in line)
-    x, y, p = claim.split(" | ")[2:5]
+    x, y, paired, p = claim.split(" | ")[2:6]
     assert (x, y, p) == (reg0.split(" | ")[6], flat.split(" | ")[6], reg0.split(" | ")[7])
+    # Beside the unpaired interval, X - Y seed by seed (the seeds share their evaluation episodes).
+    assert paired == ", ".join(f"{k}: {a - b:+.2f}" for k, (a, b) in enumerate(zip(five["hier_reg0"], five["flat"])))
     assert x != y and "[0.080," not in x  # five seeds: not simply the worst to the best seed
 
 
