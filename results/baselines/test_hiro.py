@@ -1,0 +1,133 @@
+"""results/baselines/hiro.py: the goal transition, the low-level reward, the off-policy correction,
+HIRO + Freeze, and a tiny run that learns."""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import hiro  # noqa: E402
+
+
+def test_the_goal_transition_keeps_the_point_aimed_at_fixed_along_a_path():
+    rng = np.random.default_rng(0)
+    path = rng.normal(size=(12, 6)).cumsum(0)  # s_0 .. s_11 on the subgoal slice
+    g = rng.normal(size=6)
+    aimed = path[0] + g
+    for s, s_next in zip(path[:-1], path[1:]):
+        g = hiro.goal_transition(s, g, s_next)
+        assert np.allclose(s_next + g, aimed)
+    assert not np.allclose(g, rng.normal(size=6) * 0)  # g itself moves: only s + g is fixed
+
+
+def test_the_low_level_reward_is_zero_exactly_when_the_subgoal_is_reached():
+    s, g = np.array([[0.1, 0.2], [1.0, -1.0]]), np.array([[0.3, -0.2], [0.5, 0.5]])
+    assert np.array_equal(hiro.low_level_reward(s, g, s + g), np.zeros(2))
+    missed = hiro.low_level_reward(s, g, s + g + np.array([[1e-3, 0.0], [0.0, -0.4]]))
+    assert np.all(missed < 0) and np.allclose(missed, [-1e-3, -0.4])
+
+
+class LinearWorker(nn.Module):
+    """A known low-level policy: a = W g (the state is ignored), so the likelihood of stored actions
+    is largest for the subgoal that made them."""
+
+    def __init__(self, k: int, action_dim: int):
+        super().__init__()
+        self.weight = torch.randn(action_dim, k, generator=torch.Generator().manual_seed(1))
+
+    def forward(self, state, goal):
+        return goal @ self.weight.T
+
+
+def actions_of(worker, observations, slices, subgoal):
+    """The c actions the worker takes for subgoal g_0, the subgoal carried along the path by h."""
+    carried = subgoal[:, None] + slices[:, :1] - slices[:, :-1]  # g_i = g_0 + s_0 - s_i
+    return worker(observations, carried)
+
+
+def test_the_off_policy_correction_keeps_the_subgoal_that_makes_the_stored_actions_most_likely():
+    B, c, k, A, S = 16, 10, 2, 3, 5
+    generator = torch.Generator().manual_seed(0)
+    worker = LinearWorker(k, A)
+    observations = torch.randn(B, c, S, generator=generator)
+    slices = torch.randn(B, c + 1, k, generator=generator).cumsum(1) * 0.1
+    proposed = torch.rand(B, k, generator=generator) * 2 - 1
+    low, high = -np.ones(k, np.float32) * 5, np.ones(k, np.float32) * 5
+    # The actions came from the proposed subgoal: the correction keeps it (index 0).
+    kept, index = hiro.correct_subgoals(worker, observations, slices, actions_of(worker, observations, slices, proposed),
+                                        proposed, np.random.default_rng(0), 8, 0.5, low, high)
+    assert torch.equal(index, torch.zeros(B, dtype=torch.long)) and torch.allclose(kept, proposed)
+    # They came from s_{t+c} - s_t (the worker reached where it went): that candidate (index 1) wins.
+    delta = slices[:, -1] - slices[:, 0]
+    kept, index = hiro.correct_subgoals(worker, observations, slices, actions_of(worker, observations, slices, delta),
+                                        proposed, np.random.default_rng(0), 8, 0.5, low, high)
+    assert torch.equal(index, torch.ones(B, dtype=torch.long)) and torch.allclose(kept, delta)
+    # They came from a third subgoal: the candidate kept is the one whose actions are nearest to them.
+    third = delta + 0.3
+    actions = actions_of(worker, observations, slices, third)
+    kept, index = hiro.correct_subgoals(worker, observations, slices, actions, proposed, np.random.default_rng(0), 8,
+                                        0.5, low, high)
+    rng = np.random.default_rng(0)  # the same candidates, drawn again
+    samples = delta.numpy()[:, None] + 0.5 * rng.standard_normal((B, 8, k))
+    options = torch.from_numpy(np.clip(np.concatenate([proposed.numpy()[:, None], delta.numpy()[:, None], samples], 1),
+                                       low, high).astype(np.float32))
+    errors = torch.stack([((actions - actions_of(worker, observations, slices, options[:, j])) ** 2).sum((1, 2))
+                          for j in range(10)], 1)
+    assert torch.equal(index, errors.argmin(1))
+
+
+TINY = dict(epochs=2, cycles=2, episodes=2, eval_episodes=2, batch_size=16, threads=1)
+
+
+def test_freeze_trains_the_low_level_alone_first_and_then_leaves_it_unchanged():
+    run = hiro.Hiro(hiro.HiroSettings(env="PointMaze_UMaze-v3", worker="small", freeze=0.5, **TINY))
+    try:
+        snapshot = lambda net: [p.detach().clone() for p in net.parameters()]  # noqa: E731
+        low0, high0 = snapshot(run.low.actor) + snapshot(run.low.critic), snapshot(run.high.actor)
+        first = run.train_epoch()  # the first half of the env steps: pre-training
+        low1, high1 = snapshot(run.low.actor) + snapshot(run.low.critic), snapshot(run.high.actor)
+        second = run.train_epoch()
+        low2, high2 = snapshot(run.low.actor) + snapshot(run.low.critic), snapshot(run.high.actor)
+    finally:
+        run.close()
+    assert first["pretraining"] == 1 and second["pretraining"] == 0 and second["agent"] == "hiro_freeze"
+    assert any(not torch.equal(a, b) for a, b in zip(low0, low1))  # pre-training moved the low level
+    assert all(torch.equal(a, b) for a, b in zip(high0, high1))    # and not the high level
+    assert all(torch.equal(a, b) for a, b in zip(low1, low2))      # then the low level is frozen
+    assert any(not torch.equal(a, b) for a, b in zip(high1, high2))  # while the high level trains
+
+
+class ZeroAction:
+    """The zero action on the same evaluation episodes (mhrl.evaluate's protocol): chance."""
+    hierarchical = False
+    s = None
+
+    def act(self, raw_state, raw_goal, rng=None, subgoal=None):
+        return np.zeros((raw_state.shape[0], 2), np.float32)
+
+
+def test_a_tiny_run_learns_to_reach_goals_in_a_small_maze_above_chance(tmp_path):
+    """PointMaze_UMaze with the dense reward, 9000 env steps: HIRO reaches goals that the zero action,
+    on the same evaluation episodes, does not."""
+    log = tmp_path / "hiro.csv"
+    assert hiro.main(["--env", "PointMaze_UMaze-v3", "--worker", "capable", "--reward", "dense", "--epochs", "3",
+                      "--cycles", "5", "--episodes", "2", "--eval-episodes", "20", "--batch-size", "64",
+                      "--seed", "0", "--log", str(log)]) == 0
+    success = [float(row.split(",")[2]) for row in open(log).read().splitlines()[1:]]
+    gym, (env, info) = hiro.mhrl.import_gymnasium(), hiro.mhrl.probe_env("PointMaze_UMaze-v3")
+    env.close()
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("PointMaze_UMaze-v3")] * 20,
+                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    try:
+        zero = ZeroAction()
+        zero.s = type("S", (), {"replan_every": 1, "plan_delay": 0})
+        chance = max(hiro.mhrl.evaluate(zero, envs, info, 20, np.random.default_rng([0, epoch, 1]))
+                     for epoch in range(3))
+    finally:
+        envs.close()
+    assert max(success) >= chance + 0.1, (success, chance)
