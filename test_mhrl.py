@@ -1368,7 +1368,7 @@ def test_replanning_and_delay_are_logged_taken_by_eval_and_refused_for_the_flat_
     assert rc == 0 and "a plan every 2 steps, 3 steps late" in out, err
     rc, out, err = run_main(capsys, ["--eval", str(checkpoint), "--eval-episodes", "2", "--replan-every", "1",
                                      "--plan-delay", "0"])  # the checkpoint's own are 5 and 1
-    assert rc == 0 and "episodes\n" in out and "a plan" not in out, err  # Algorithm 3 as it is: not mentioned
+    assert rc == 0 and "episodes, fp32 products\n" in out and "a plan" not in out, err  # Algorithm 3: not mentioned
     rc, out, err = run_main(capsys, ["--eval", str(checkpoint), "--eval-episodes", "2", "--replan-every", "1"])
     assert rc == 0 and "a plan at every step, 1 step late" in out, err
     rc, _, err = run_main(capsys, ["--env", "FetchPush-v4", "--agent", "flat", *TINY, "--replan-every", "2"])
