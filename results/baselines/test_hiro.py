@@ -10,8 +10,9 @@ import torch
 import torch.nn as nn
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+sys.path[:0] = [HERE, os.path.dirname(HERE)]
 import hiro  # noqa: E402
+from chance import zero_action_by_epoch  # noqa: E402  (results/chance.py)
 
 
 def test_the_goal_transition_keeps_the_point_aimed_at_fixed_along_a_path():
@@ -102,15 +103,6 @@ def test_freeze_trains_the_low_level_alone_first_and_then_leaves_it_unchanged():
     assert any(not torch.equal(a, b) for a, b in zip(high1, high2))  # while the high level trains
 
 
-class ZeroAction:
-    """The zero action on the same evaluation episodes (mhrl.evaluate's protocol): chance."""
-    hierarchical = False
-    s = None
-
-    def act(self, raw_state, raw_goal, rng=None, subgoal=None):
-        return np.zeros((raw_state.shape[0], 2), np.float32)
-
-
 def test_a_tiny_run_learns_to_reach_goals_in_a_small_maze_above_chance(tmp_path):
     """PointMaze_UMaze with the dense reward, 9000 env steps: HIRO reaches goals that the zero action,
     on the same evaluation episodes, does not."""
@@ -119,15 +111,5 @@ def test_a_tiny_run_learns_to_reach_goals_in_a_small_maze_above_chance(tmp_path)
                       "--cycles", "5", "--episodes", "2", "--eval-episodes", "20", "--batch-size", "64",
                       "--seed", "0", "--log", str(log)]) == 0
     success = [float(row.split(",")[2]) for row in open(log).read().splitlines()[1:]]
-    gym, (env, info) = hiro.mhrl.import_gymnasium(), hiro.mhrl.probe_env("PointMaze_UMaze-v3")
-    env.close()
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make("PointMaze_UMaze-v3")] * 20,
-                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    try:
-        zero = ZeroAction()
-        zero.s = type("S", (), {"replan_every": 1, "plan_delay": 0})
-        chance = max(hiro.mhrl.evaluate(zero, envs, info, 20, np.random.default_rng([0, epoch, 1]))
-                     for epoch in range(3))
-    finally:
-        envs.close()
+    chance = max(zero_action_by_epoch("PointMaze_UMaze-v3", 0, 3, 20))  # on the same evaluation episodes
     assert max(success) >= chance + 0.1, (success, chance)
