@@ -23,7 +23,8 @@ The method, as the HIRO paper states it:
 
 What the HIRO paper leaves to the task, and what is chosen here (also in results/README.md):
 - The subgoal slice and range (SUBGOAL_SPACES): Fetch, the gripper and object positions, +-0.2 m
-  per coordinate per 10 steps; PointMaze, the ball's (x, y), +-1 m.
+  per coordinate per 10 steps (10 steps of the largest action move the gripper about 0.3 m); PointMaze,
+  the ball's (x, y), +-0.5 m (its velocity is capped at 5 m/s and a step is 0.01 s).
 - Exploration: Gaussian, 0.1 of the range at both levels (HIRO: 1.0 in ranges of about 10 to 30).
 - Off-policy correction samples: standard deviation 0.5 of the subgoal range.
 - TD3 as Fujimoto et al.: twin critics, target policy noise 0.2 (clipped to 0.5) of the range,
@@ -62,7 +63,7 @@ import mhrl  # noqa: E402
 # env id prefix -> (the coordinates of the observation a subgoal lives in, and the subgoal range:
 # the largest change per coordinate in c steps). Gymnasium-Robotics' AntMaze keeps the ant's (x, y)
 # out of its observation (only in the achieved goal), so a subgoal there needs more than a slice.
-SUBGOAL_SPACES = {"Fetch": (slice(0, 6), 0.2), "PointMaze": (slice(0, 2), 1.0)}
+SUBGOAL_SPACES = {"Fetch": (slice(0, 6), 0.2), "PointMaze": (slice(0, 2), 0.5)}
 WORKERS = {"capable": [300, 300], "small": [8, 8]}
 
 

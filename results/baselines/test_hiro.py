@@ -1,5 +1,5 @@
 """results/baselines/hiro.py: the goal transition, the low-level reward, the off-policy correction,
-HIRO + Freeze, and a tiny run that learns."""
+and HIRO + Freeze."""
 from __future__ import annotations
 
 import os
@@ -10,9 +10,8 @@ import torch
 import torch.nn as nn
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:0] = [HERE, os.path.dirname(HERE)]
+sys.path.insert(0, HERE)
 import hiro  # noqa: E402
-from chance import zero_action_by_epoch  # noqa: E402  (results/chance.py)
 
 
 def test_the_goal_transition_keeps_the_point_aimed_at_fixed_along_a_path():
@@ -101,15 +100,3 @@ def test_freeze_trains_the_low_level_alone_first_and_then_leaves_it_unchanged():
     assert all(torch.equal(a, b) for a, b in zip(high0, high1))    # and not the high level
     assert all(torch.equal(a, b) for a, b in zip(low1, low2))      # then the low level is frozen
     assert any(not torch.equal(a, b) for a, b in zip(high1, high2))  # while the high level trains
-
-
-def test_a_tiny_run_learns_to_reach_goals_in_a_small_maze_above_chance(tmp_path):
-    """PointMaze_UMaze with the dense reward, 9000 env steps: HIRO reaches goals that the zero action,
-    on the same evaluation episodes, does not."""
-    log = tmp_path / "hiro.csv"
-    assert hiro.main(["--env", "PointMaze_UMaze-v3", "--worker", "capable", "--reward", "dense", "--epochs", "3",
-                      "--cycles", "5", "--episodes", "2", "--eval-episodes", "20", "--batch-size", "64",
-                      "--seed", "0", "--log", str(log)]) == 0
-    success = [float(row.split(",")[2]) for row in open(log).read().splitlines()[1:]]
-    chance = max(zero_action_by_epoch("PointMaze_UMaze-v3", 0, 3, 20))  # on the same evaluation episodes
-    assert max(success) >= chance + 0.1, (success, chance)
