@@ -124,8 +124,8 @@ class Settings:
                               "checkpoint (never one that a running run holds)")
     eval: str = setting("", "evaluate this checkpoint or agent file, print its success rate and exit")
     video: str = setting("", "with --eval: render its episodes off-screen to this .mp4 or .gif, the goal (red) and "
-                         "a hierarchy's subgoal (blue) marked; --eval-episodes defaults to 3 here (needs imageio, "
-                         "and imageio-ffmpeg for .mp4: results/requirements.txt)")
+                         "a hierarchy's subgoal (blue) marked; --eval-episodes defaults to 3 and --precision to fp32 "
+                         "here (needs imageio, and imageio-ffmpeg for .mp4: results/requirements.txt)")
     resume: str = setting("", "continue the run saved in this checkpoint")
     export_agent: tuple = setting((), "CKPT OUT: write the agent file OUT of checkpoint CKPT (as --save-agent)")
     export_worker: tuple = setting((), "CKPT OUT: write the worker of checkpoint or agent file CKPT alone to the ONNX file OUT, "
@@ -1696,9 +1696,12 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
     if settings.video:
         choose_offscreen_gl()  # before the env that renders is made
     episodes = settings.eval_episodes if "eval_episodes" in given or not settings.video else 3
+    # A video acts one env at a time, where bf16 products are slow (and emulated on many CPUs): fp32
+    # unless --precision is given. The line printed names the precision.
+    video_precision = {"precision": "fp32"} if settings.video and "precision" not in given else {}
     trainer = load_trained(settings.eval, state, eval_episodes=episodes, seed=settings.seed,
                            **{n: getattr(settings, n) for n in EVAL_TAKES - {"eval", "eval_episodes", "seed", "video"}
-                              if n in given})
+                              if n in given}, **video_precision)
     s, rng = trainer.s, np.random.default_rng([settings.seed, 2])
     try:
         if settings.video:

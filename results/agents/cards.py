@@ -86,12 +86,17 @@ def card(name: str) -> dict:
 
 
 def export(runs_dir: str) -> None:
-    """Each agent file from its run's checkpoint (RUNS_DIR/<jobs folder>/<job name>.pt)."""
+    """Each agent file from its run's checkpoint (RUNS_DIR/<jobs folder>/<job name>.pt), once the run
+    has trained all its epochs."""
     for name in AGENTS:
         job = job_of(name)
         checkpoint = os.path.join(runs_dir, job.experiment, job.name + ".pt")
         if not os.path.exists(checkpoint):
             print(f"{name}: no checkpoint {checkpoint} yet")
+            continue
+        trained = mhrl.load_checkpoint(checkpoint)["training"]["epoch"]
+        if trained < job.epochs:  # a run still training: its agent is not the one the rule names
+            print(f"{name}: {checkpoint} has trained {trained} of its {job.epochs} epochs; not exported")
             continue
         if mhrl.main(["--export-agent", checkpoint, os.path.join(HERE, f"{name}.pt")]) != 0:
             raise SystemExit(1)
@@ -105,6 +110,8 @@ def table(cards: list[dict]) -> str:
                     f"{c['epochs']} epochs, {int(c['env_steps']) // 1000}k env steps | **{c['success']}** "
                     f"[{c['ci_low']}, {c['ci_high']}], {c['eval_episodes']} episodes | {c['precision']} ({c['bf16_engine']}), {c['date']} | "
                     f"`{c['trained_by']}` / `{c['evaluated_by']}` | {c['file_mb']} MB |")
+    rows += ["", "The commands that trained them (`--log` beside `--save`):", ""]
+    rows += [f"- `{c['agent']}`: `{c['command']}`" for c in cards]
     return "\n".join(rows)
 
 
