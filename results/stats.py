@@ -56,6 +56,13 @@ LABELS = {
     "flat_capable": "Flat, capable worker",
     "hier_reg0": "Hierarchy (λ=0)",
     "hier_reg1": "Hierarchy + Reg. (λ=1)",
+    "hier_concat": "Hierarchy (λ=1), concat critic",
+    "flat_concat": "Flat, concat critic",
+    "hops1": "Hierarchy (λ=1), 1 hop",
+    "hops4": "Hierarchy (λ=1), 4 hops",
+    "hier_capable": "Hierarchy (λ=1), capable worker",
+    "hier_quadrants_reg0": "Quadrants (λ=0)",
+    "hier_quadrants_reg1": "Quadrants (λ=1)",
 }
 
 
@@ -300,7 +307,7 @@ def verdict(relation: str, x: tuple[float, float], y: tuple[float, float]) -> st
 @dataclasses.dataclass
 class Comparison:
     experiment: str   # folder under results/
-    x: str            # method folder, or "chance"
+    x: str            # method folder, "chance", or "<other experiment>:<method>" (e.g. Figure 3's λ=1)
     relation: str     # ">" or "="
     y: str
     score: str = "final"
@@ -323,17 +330,47 @@ CLAIMS = [
           [Comparison(e, h, ">", "chance") for e in FIG3 for h in ["hier_reg0", "hier_reg1"]]),
     Claim("Trajectory regularisation tends to help the hierarchy, most noticeably on PointMaze (Sec. 5.3.1)",
           [Comparison(e, "hier_reg1", ">", "hier_reg0") for e in FIG3]),
+    Claim("Without MRN's metric (a concat critic) the hierarchy collapses, while the flat agent still learns "
+          "(App. F, Fig. 13)",
+          [Comparison("fig13", "fig3/fetchpush:hier_reg1", ">", "hier_concat"),
+           Comparison("fig13", "flat_concat", ">", "chance")]),
+    Claim("On FetchPush the number of hops makes no significant difference (App. A.3, Fig. 8)",
+          [Comparison("fig8", h, "=", "fig3/fetchpush:hier_reg1") for h in ["hops1", "hops4"]]),
+    Claim("With the capable worker the hierarchy is competitive with the flat agent (Sec. 5.3.2, Fig. 4)",
+          [Comparison("fig4", "hier_capable", "=", "flat_capable")]),
+    Claim("Four small quadrant workers match the capable flat agent at λ=0, and do better at λ=1 "
+          "(Sec. 5.4, Fig. 5)",
+          [Comparison("fig5", "hier_quadrants_reg0", "=", "flat_capable"),
+           Comparison("fig5", "hier_quadrants_reg1", ">", "flat_capable")]),
 ]
 
 
+def where(experiment: str, method: str) -> tuple[str, str]:
+    """(experiment, method) of one side: "fig3/fetchpush:hier_reg1" names another experiment's method."""
+    return tuple(method.split(":", 1)) if ":" in method else (experiment, method)
+
+
+def side_label(experiment: str, method: str) -> str:
+    other, name = where(experiment, method)
+    return label(name) + (f" (`{other}`)" if other != experiment else "")
+
+
+def side_runs(experiment: str, method: str) -> list[dict[str, np.ndarray]]:
+    other, name = where(experiment, method)
+    return experiment_logs(os.path.join(RESULTS, other)).get(name, [])
+
+
 def side(experiment: str, method: str, score: str) -> tuple[str, np.ndarray | None, tuple[float, float, float]]:
-    """(name, per-run scores or None for chance, (iqm, low, high)) of one side of a comparison."""
+    """(name, per-run scores or None for chance, (iqm, low, high)) of one side of a comparison. A
+    method of another experiment keeps that experiment's names for its bootstrap, so its interval
+    is the one that experiment's own tables give."""
     folder = os.path.join(RESULTS, experiment)
     if method == "chance":
         level = CHANCE[env_of(folder)]
         return f"chance ({level:g})", None, (level, level, level)
-    scores = SCORES[score](experiment_logs(folder)[method])
-    return label(method), scores, iqm_interval(scores, experiment, method, score)
+    other, name = where(experiment, method)
+    scores = SCORES[score](side_runs(experiment, method))
+    return side_label(experiment, method), scores, iqm_interval(scores, other, name, score)
 
 
 def budget(experiment: str) -> str:
@@ -354,9 +391,8 @@ def paired_differences(experiment: str, x: str, y: str, x_scores: np.ndarray, y_
     shows as a difference near 0, not as a gap. '—' against chance."""
     if y_scores is None:
         return "—"
-    folder = os.path.join(RESULTS, experiment)
-    x_by_seed = dict(zip(method_seeds(folder, x), x_scores))
-    y_by_seed = dict(zip(method_seeds(folder, y), y_scores))
+    x_by_seed = dict(zip(method_seeds(os.path.join(RESULTS, where(experiment, x)[0]), where(experiment, x)[1]), x_scores))
+    y_by_seed = dict(zip(method_seeds(os.path.join(RESULTS, where(experiment, y)[0]), where(experiment, y)[1]), y_scores))
     return ", ".join(f"{s}: {x_by_seed[s] - y_by_seed[s]:+.2f}" for s in sorted(x_by_seed.keys() & y_by_seed.keys()))
 
 
@@ -369,13 +405,14 @@ def claims_table(equivalences: str = EQUIVALENCES) -> list[str]:
              "| P(X > Y) [95% CI] | verdict |", "|---|---|---|---|---|---|---|"]
     for claim in CLAIMS:
         for i, c in enumerate(claim.comparisons):
-            logs = experiment_logs(os.path.join(RESULTS, c.experiment))
-            names = [side(c.experiment, m, c.score)[0] if m == "chance" else label(m) for m in (c.x, c.y)]
+            logs = {m: side_runs(c.experiment, m) for m in (c.x, c.y) if m != "chance"}
+            names = [side(c.experiment, m, c.score)[0] if m == "chance" else side_label(c.experiment, m)
+                     for m in (c.x, c.y)]
             row = f"| {claim.text if i == 0 else '〃'} | {budget(c.experiment)}: {names[0]} {c.relation} {names[1]} ({c.score}) |"
             seeds = {m: len(logs.get(m, [])) for m in {c.x, c.y} - {"chance"}}
             if min(seeds.values()) < SEEDS_FOR_A_VERDICT:  # a study still running: no interval yet
                 have = [names[k] if m == "chance" else
-                        f"{label(m)}: {seeds[m]} seed{'s' * (seeds[m] != 1)} finished"
+                        f"{side_label(c.experiment, m)}: {seeds[m]} seed{'s' * (seeds[m] != 1)} finished"
                         + (f" (a verdict needs {SEEDS_FOR_A_VERDICT})" if seeds[m] < SEEDS_FOR_A_VERDICT else "")
                         for k, m in enumerate((c.x, c.y))]
                 lines.append(f"{row} {have[0]} | {have[1]} | — | — | **pending** |")

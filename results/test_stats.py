@@ -86,7 +86,9 @@ def test_every_method_a_claim_compares_has_committed_logs_and_every_experiment_a
         for c in claim.comparisons:
             folder = os.path.join(stats.RESULTS, c.experiment)
             assert stats.env_of(folder) in stats.CHANCE
-            for method in {c.x, c.y} - {"chance"}:
+            for side in {c.x, c.y} - {"chance"}:
+                experiment, method = stats.where(c.experiment, side)  # a side may be another experiment's
+                folder = os.path.join(stats.RESULTS, experiment)
                 runs = stats.method_logs(folder).get(method, [])
                 if len(runs) < stats.SEEDS_FOR_A_VERDICT:
                     planned = [log for log in jobs.results_jobs()
@@ -235,3 +237,26 @@ def test_an_empty_entry_is_nan_a_hash_stays_text_and_scores_skip_the_epochs_a_co
     assert np.isnan(run["success_rate_flat_acting"][[0, 2]]).all() and run["code_sha256"][0] == "123456789012"
     assert np.isclose(stats.final_scores([run], "success_rate_flat_acting")[0], 0.1)  # epochs 2-4: 0.05, 0.15
     assert np.isclose(stats.final_scores([run])[0], 0.3)
+
+
+def test_a_side_of_another_experiment_is_scored_from_its_logs_and_paired_by_seed(study, tmp_path, monkeypatch):
+    """Figure 13 compares its concat hierarchy with Figure 3's λ=1: "<experiment>:<method>" names a side
+    in another folder, scored with that experiment's names (so the interval is its own tables')."""
+    for seed in range(3):
+        study("flat", seed, 0.1 + 0.01 * seed, A)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "jobs.txt").write_text("".join(f"hier/seed{k}.csv --env FetchPush-v4 --epochs 3 --seed {k}\n"
+                                            for k in range(3)))
+    jobs.results_jobs.cache_clear()
+    for seed in range(3):
+        mhrl.write_csv(other / "hier" / f"seed{seed}.csv",
+                       [{"epoch": e, "env_steps": e * 50000, "success_rate": 0.5 + 0.1 * seed, "updates": e * 100,
+                         "wall_seconds": e * 60.0, "code_sha256": A} for e in range(1, 4)])
+    monkeypatch.setattr(stats, "CLAIMS", [stats.Claim("other's hier beats flat", [
+        stats.Comparison("exp", "other:hier", ">", "flat")])])
+    row = stats.claims_table(equivalences(tmp_path))[2]
+    assert "hier (`other`) > Flat" in row and row.endswith("| **holds** |")
+    x, _, paired = row.split(" | ")[2:5]
+    assert x == stats.fmt(*stats.iqm_interval(np.array([0.5, 0.6, 0.7]), "other", "hier", "final"))
+    assert paired == "0: +0.40, 1: +0.49, 2: +0.58"
