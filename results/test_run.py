@@ -22,6 +22,7 @@ import pytest
 RUNNER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "run.py")
 sys.path.insert(0, os.path.dirname(RUNNER))
 pytest.importorskip("ray")  # results/requirements.txt
+pytestmark = pytest.mark.xdist_group("ray")  # one Ray instance at a time (pytest.ini)
 import jobs  # noqa: E402  (results/ is not a package)
 import run  # noqa: E402
 TINY = ("--env PointMaze_Medium_Diverse_GR-v3 --cycles 1 --episodes 2 --updates 1 --batch-size 8 "

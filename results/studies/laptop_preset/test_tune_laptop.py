@@ -18,6 +18,7 @@ import pytest
 
 pytest.importorskip("ray")
 pytest.importorskip("ray.tune")  # Tune needs pyarrow: pip install "ray[tune]"
+pytestmark = pytest.mark.xdist_group("ray")  # one Ray instance at a time (pytest.ini)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCRIPT = os.path.join(HERE, "tune_laptop.py")
