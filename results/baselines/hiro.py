@@ -33,6 +33,9 @@ What the HIRO paper leaves to the task, and what is chosen here (also in results
   actor updates every 2 critic updates, Polyak 0.005, discount 0.99 at both levels, batch 100,
   Adam with learning rates 1e-4 (actors) and 1e-3 (critics), one low-level update per env step and
   one high-level update per c env steps, no input normalisation.
+- Precision (--precision auto): the off-policy correction's products (10,000 rows through the low
+  level's actor per high-level update) in bf16 where the CPU computes bf16 products in hardware, by
+  mhrl.py's rule; fp32 elsewhere, and everywhere else. The correction only ranks the 10 candidates.
 - Workers (--worker): capable, 2 x 300 hidden units, as the HIRO paper; small, 2 x 8, as the paper
   states for its resource-constrained HIRO runs. The high level always has 2 x 300.
 - Rewards (--reward): sparse, the env's own (0 on success, -1 elsewhere, mhrl's convention); dense,
@@ -94,6 +97,7 @@ class HiroSettings:
     eval_episodes: int = 100
     seed: int = 0
     threads: int = 1
+    precision: str = "auto"      # of the off-policy correction's products; auto: bf16 where the CPU has bf16 products
     log: str = ""                # a CSV row after every epoch
     save: str = ""               # a checkpoint after every epoch, before its row is logged: --resume continues it
 
@@ -111,12 +115,14 @@ def low_level_reward(s: np.ndarray, g: np.ndarray, s_next: np.ndarray) -> np.nda
 
 def correct_subgoals(actor: nn.Module, observations: torch.Tensor, slices: torch.Tensor, actions: torch.Tensor,
                      subgoals: torch.Tensor, rng: np.random.Generator, candidates: int, std: float,
-                     low: np.ndarray, high: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+                     low: np.ndarray, high: np.ndarray,
+                     precision: str = "fp32") -> tuple[torch.Tensor, torch.Tensor]:
     """The off-policy correction of a batch of high-level transitions. observations (B, c, S) and
     slices (B, c + 1, k) are s_t .. s_{t+c-1} and the slices of s_t .. s_{t+c}; actions (B, c, A) the
     low level's stored actions; subgoals (B, k) the proposed g_t. Returns the kept subgoal (B, k),
     the candidate that maximises log mu_lo(a_t..a_{t+c-1} | s, g~) with g~ carried along by h, and
-    the index kept (0: the original, 1: s_{t+c} - s_t, then the samples)."""
+    the index kept (0: the original, 1: s_{t+c} - s_t, then the samples). precision "bf16": the
+    actor's products in bf16, ~3x faster for these B x c x (2 + n) rows where the CPU has bf16 products."""
     B, c, k = slices.shape[0], slices.shape[1] - 1, slices.shape[2]
     delta = (slices[:, -1] - slices[:, 0]).numpy()
     samples = delta[:, None] + std * rng.standard_normal((B, candidates, k))
@@ -125,8 +131,8 @@ def correct_subgoals(actor: nn.Module, observations: torch.Tensor, slices: torch
     n = options.shape[1]
     # g~ at step i: g~_0 + s_0 - s_i (h applied i times), for every candidate at once.
     carried = options[:, None] + (slices[:, None, :1] - slices[:, :c, None])  # (B, c, n, k)
-    with torch.no_grad():
-        predicted = actor(observations[:, :, None].expand(B, c, n, -1), carried)  # (B, c, n, A)
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16, enabled=precision == "bf16"):
+        predicted = actor(observations[:, :, None].expand(B, c, n, -1), carried).float()  # (B, c, n, A)
     score = -((actions[:, :, None] - predicted) ** 2).sum(-1).sum(1)  # (B, n): log-likelihood up to scale
     kept = score.argmax(1)
     return options[torch.arange(B), kept], kept
@@ -301,6 +307,7 @@ class Hiro:
         self.eval_envs = gym.vector.SyncVectorEnv([lambda: gym.make(h.env)] * min(h.eval_episodes, 100),
                                                   autoreset_mode=off)
         self.low_data, self.high_data = Ring(h.buffer_size), Ring(h.buffer_size // h.c)
+        self.precision = mhrl.resolve_precision(h.precision, h.batch_size * h.c * (2 + h.candidates))
         self.epoch = self.env_steps = 0
         self.rows: list[dict] = []  # the log, one row per epoch; kept in the checkpoint
         self.provenance = {"code_sha256": mhrl.code_provenance(os.path.abspath(__file__))["code_sha256"],
@@ -343,7 +350,7 @@ class Hiro:
                              "next_goal"])
         corrected, kept = correct_subgoals(self.low.actor, observations, slices, actions, subgoal, self.rng,
                                            self.h.candidates, self.h.candidate_std * self.high_bound,
-                                           self.low_bound, self.high_bound)
+                                           self.low_bound, self.high_bound, self.precision)
         losses = self.high.update(state, goal, corrected, reward, next_state, next_goal)
         return {**losses, "kept_original": float((kept == 0).float().mean())}
 
@@ -376,7 +383,7 @@ class Hiro:
                **{k: sums[k] / counts[k] for k in sorted(sums)}, "train_seconds": train_seconds,
                "epoch_seconds": time.perf_counter() - started, "pretraining": int(pretraining),
                "env": h.env, "agent": "hiro_freeze" if h.freeze else "hiro", "worker": h.worker, "reward": h.reward,
-               "seed": h.seed, **self.provenance}
+               "seed": h.seed, "precision": self.precision, **self.provenance}
         self.rows.append(row)
         return row
 
@@ -432,7 +439,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default),
                                 **({"default": field.default} if defaults else {}),
                                 **({"choices": list(WORKERS)} if field.name == "worker" else
-                                   {"choices": ["sparse", "dense"]} if field.name == "reward" else {}))
+                                   {"choices": ["sparse", "dense"]} if field.name == "reward" else
+                                   {"choices": ["auto", "fp32", "bf16"]} if field.name == "precision" else {}))
         parser.add_argument("--resume", metavar="CHECKPOINT", help="continue the run of a checkpoint "
                             f"(it may also be given {', '.join('--' + k for k in RESUME_MAY_SET)})")
         return parser

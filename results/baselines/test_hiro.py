@@ -62,7 +62,8 @@ def actions_of(worker, observations, slices, subgoal):
     return worker(observations, carried)
 
 
-def test_the_off_policy_correction_keeps_the_subgoal_that_makes_the_stored_actions_most_likely():
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_the_off_policy_correction_keeps_the_subgoal_that_makes_the_stored_actions_most_likely(precision):
     B, c, k, A, S = 16, 10, 2, 3, 5
     generator = torch.Generator().manual_seed(0)
     worker = LinearWorker(k, A)
@@ -72,25 +73,29 @@ def test_the_off_policy_correction_keeps_the_subgoal_that_makes_the_stored_actio
     low, high = -np.ones(k, np.float32) * 5, np.ones(k, np.float32) * 5
     # The actions came from the proposed subgoal: the correction keeps it (index 0).
     kept, index = hiro.correct_subgoals(worker, observations, slices, actions_of(worker, observations, slices, proposed),
-                                        proposed, np.random.default_rng(0), 8, 0.5, low, high)
+                                        proposed, np.random.default_rng(0), 8, 0.5, low, high, precision)
     assert torch.equal(index, torch.zeros(B, dtype=torch.long)) and torch.allclose(kept, proposed)
     # They came from s_{t+c} - s_t (the worker reached where it went): that candidate (index 1) wins.
     delta = slices[:, -1] - slices[:, 0]
     kept, index = hiro.correct_subgoals(worker, observations, slices, actions_of(worker, observations, slices, delta),
-                                        proposed, np.random.default_rng(0), 8, 0.5, low, high)
+                                        proposed, np.random.default_rng(0), 8, 0.5, low, high, precision)
     assert torch.equal(index, torch.ones(B, dtype=torch.long)) and torch.allclose(kept, delta)
     # They came from a third subgoal: the candidate kept is the one whose actions are nearest to them.
     third = delta + 0.3
     actions = actions_of(worker, observations, slices, third)
     kept, index = hiro.correct_subgoals(worker, observations, slices, actions, proposed, np.random.default_rng(0), 8,
-                                        0.5, low, high)
+                                        0.5, low, high, precision)
     rng = np.random.default_rng(0)  # the same candidates, drawn again
     samples = delta.numpy()[:, None] + 0.5 * rng.standard_normal((B, 8, k))
     options = torch.from_numpy(np.clip(np.concatenate([proposed.numpy()[:, None], delta.numpy()[:, None], samples], 1),
                                        low, high).astype(np.float32))
     errors = torch.stack([((actions - actions_of(worker, observations, slices, options[:, j])) ** 2).sum((1, 2))
                           for j in range(10)], 1)
-    assert torch.equal(index, errors.argmin(1))
+    if precision == "fp32":
+        assert torch.equal(index, errors.argmin(1))
+    else:  # bf16 rounds the predictions: the candidate kept is the nearest, or within rounding of it
+        chosen = errors[torch.arange(B), index]
+        assert torch.all(chosen <= errors.min(1).values * 1.05 + 1e-4) and (index == errors.argmin(1)).float().mean() > 0.8
 
 
 TINY = dict(epochs=2, cycles=2, episodes=2, eval_episodes=2, batch_size=16, threads=1)
