@@ -16,8 +16,9 @@ facts, the networks (MRN critic, worker, planner, decoder), the replay buffer wi
 HER and triplets, the losses (Eqs. 2, 3, 4), the planner's objective (Eqs. 5-9), the agent with
 acting (Algorithms 2-3) and its update, and training (Algorithm 1). Below a labelled line comes
 what runs it: vector envs, precision, progress, checkpoints and logs, run files, presets, the
-command line, agent files, video and the worker's export. tutorial.md derives every equation beside the lines below
-that implement it; it also lists the authors' settings that the defaults come from.
+command line and agent files. A trained agent's video and its worker's ONNX export are scripts in
+results/agents/. tutorial.md derives every equation beside the lines below that implement it; it
+also lists the authors' settings that the defaults come from.
 """
 from __future__ import annotations
 
@@ -27,8 +28,6 @@ import csv
 import dataclasses
 import functools
 import hashlib
-import io
-import logging
 import math
 import multiprocessing
 import multiprocessing.connection
@@ -119,18 +118,12 @@ class Settings:
     save: str = setting("", "checkpoint rewritten atomically after every epoch (a fresh run refuses an existing "
                         "one; a resume saves to the checkpoint it resumes)")
     save_agent: str = setting("", "agent file rewritten after every epoch: the trained agent without replay buffer "
-                              "or optimisers (~2 MB), for --eval, --video and --export-worker")
+                              "or optimisers (~2 MB), for --eval and results/agents/")
     overwrite: bool = setting(False, "let this run replace a --log or --save that holds another run's rows or "
                               "checkpoint (never one that a running run holds)")
     eval: str = setting("", "evaluate this checkpoint or agent file, print its success rate and exit")
-    video: str = setting("", "with --eval: render its episodes off-screen to this .mp4 or .gif, the goal (red) and "
-                         "a hierarchy's subgoal (blue) marked; --eval-episodes defaults to 3 and --precision to fp32 "
-                         "here (needs imageio, and imageio-ffmpeg for .mp4: results/requirements.txt)")
     resume: str = setting("", "continue the run saved in this checkpoint")
     export_agent: tuple = setting((), "CKPT OUT: write the agent file OUT of checkpoint CKPT (as --save-agent)")
-    export_worker: tuple = setting((), "CKPT OUT: write the worker of checkpoint or agent file CKPT alone to the ONNX file OUT, "
-                                   "normalisers folded in (raw observation and goal in, raw action out), and check "
-                                   "it in onnxruntime; needs onnx, onnxscript, onnxruntime (results/requirements.txt)")
 
     @property
     def lam(self) -> float:
@@ -1629,8 +1622,6 @@ def main(argv: Optional[list[str]] = None) -> int:
             settings = apply_preset(settings, given)
             check_settings(settings)
             torch.set_num_threads(update_threads(settings))
-            if settings.export_worker:
-                return export_worker(*settings.export_worker)
             if settings.export_agent:
                 return export_agent(*settings.export_agent)
             if settings.eval:
@@ -1680,12 +1671,11 @@ def main(argv: Optional[list[str]] = None) -> int:
 
 
 EVAL_TAKES = {"eval", "eval_episodes", "seed", "episodes", "vector", "threads", "precision", "replan_every",
-              "plan_delay", "video"}
+              "plan_delay"}
 
 
 def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
-    """--eval: the agent of a checkpoint or agent file, as saved, on deterministic episodes of --seed;
-    with --video, a few of them rendered."""
+    """--eval: the agent of a checkpoint or agent file, as saved, on deterministic episodes of --seed."""
     state = load_checkpoint(settings.eval)
     saved = settings_from_checkpoint(state)
     conflicting = sorted(n for n in given - EVAL_TAKES if getattr(settings, n) != getattr(saved, n))
@@ -1693,30 +1683,21 @@ def evaluate_checkpoint(settings: Settings, given: set[str]) -> int:
         name, takes = conflicting[0], ", ".join("--" + n.replace("_", "-") for n in sorted(EVAL_TAKES - {"eval"}))
         raise UsageError(f"--{name.replace('_', '-')} {getattr(settings, name)} differs from the checkpoint's "
                          f"{getattr(saved, name)}: --eval evaluates the checkpoint as saved (it takes {takes})")
-    if settings.video:
-        choose_offscreen_gl()  # before the env that renders is made
-    episodes = settings.eval_episodes if "eval_episodes" in given or not settings.video else 3
-    # A video acts one env at a time, where bf16 products are slow (and emulated on many CPUs): fp32
-    # unless --precision is given. The line printed names the precision.
-    video_precision = {"precision": "fp32"} if settings.video and "precision" not in given else {}
-    trainer = load_trained(settings.eval, state, eval_episodes=episodes, seed=settings.seed,
-                           **{n: getattr(settings, n) for n in EVAL_TAKES - {"eval", "eval_episodes", "seed", "video"}
-                              if n in given}, **video_precision)
-    s, rng = trainer.s, np.random.default_rng([settings.seed, 2])
+    trainer = load_trained(settings.eval, state, eval_episodes=settings.eval_episodes, seed=settings.seed,
+                           **{n: getattr(settings, n) for n in EVAL_TAKES - {"eval", "eval_episodes", "seed"}
+                              if n in given})
+    s = trainer.s
     try:
-        if settings.video:
-            success = record_video(trainer, settings.video, s.eval_episodes, rng)
-        else:
-            trainer.open_envs()
-            success = evaluate(trainer.agent, trainer.eval_envs, trainer.info, s.eval_episodes, rng)
+        trainer.open_envs()
+        success = evaluate(trainer.agent, trainer.eval_envs, trainer.info, s.eval_episodes,
+                           np.random.default_rng([settings.seed, 2]))
     finally:
         trainer.close()
     every = "at every step" if s.replan_every == 1 else f"every {s.replan_every} steps"
     late = f", {s.plan_delay} step{'s' * (s.plan_delay != 1)} late" if s.plan_delay else ""
     planning = f", a plan {every}{late}" if (s.replan_every, s.plan_delay) != (1, 0) else ""  # Alg. 3: not said
     print(f"{s.env} {s.agent} agent, {s.worker} worker, epoch {trainer.epoch}: "
-          f"success rate {success:.3f} over {s.eval_episodes} episodes{planning}, {s.precision} products"
-          + (f"; video: {settings.video}" if settings.video else ""))
+          f"success rate {success:.3f} over {s.eval_episodes} episodes{planning}, {s.precision} products")
     return 0
 
 
@@ -1743,183 +1724,6 @@ def export_agent(checkpoint: str, out: str) -> int:
     print(f"{out}: the {state['settings']['agent']} agent of {checkpoint} at epoch {state['training']['epoch']}, "
           f"{os.path.getsize(out) / 1e6:.1f} MB")
     return 0
-
-
-# ==================================================================================================
-# Video: evaluation episodes rendered off-screen, the goal and the subgoal the worker acts on marked.
-# ==================================================================================================
-GOAL_RGBA, SUBGOAL_RGBA = np.array([0.9, 0.1, 0.1, 0.6]), np.array([0.1, 0.3, 1.0, 0.8])
-# Cameras (distance, azimuth, elevation, look-at point): Fetch's closer than the env's own, over the
-# table where the object moves; PointMaze Medium's from straight above. Others: the env's own.
-TABLE_CAMERA = (1.1, 160.0, -45.0, (1.3, 0.75, 0.42))
-VIDEO_CAMERAS = {"FetchPush": TABLE_CAMERA, "FetchPickAndPlace": TABLE_CAMERA,
-                 "PointMaze_Medium": (10.5, 90.0, -90.0, (0.0, 0.0, 0.0))}
-
-
-def choose_offscreen_gl() -> None:
-    """MUJOCO_GL as the user set it; else, on Linux without a display, EGL, or OSMesa where EGL is
-    missing (elsewhere Gymnasium's default, GLFW)."""
-    if os.environ.get("MUJOCO_GL") or not sys.platform.startswith("linux") or os.environ.get("DISPLAY"):
-        return
-    import importlib
-    for backend in ("egl", "osmesa"):
-        with contextlib.suppress(Exception):
-            importlib.import_module(f"mujoco.{backend}").GLContext(8, 8).free()
-            os.environ["MUJOCO_GL"] = backend
-            return
-    raise UsageError("--video: no off-screen OpenGL here; install EGL (e.g. apt install libegl1) or OSMesa "
-                     "(apt install libosmesa6), or set MUJOCO_GL")
-
-
-def goal_marker(env_id: str, goal: np.ndarray, rgba: np.ndarray) -> dict:
-    """A goal (or a decoded subgoal) in the env's goal coordinates as a MuJoCo marker: Fetch's object
-    position, PointMaze's (x, y), the Hand's object pose (position and quaternion) as an egg-sized
-    ellipsoid."""
-    import mujoco
-    if env_id.startswith("PointMaze"):
-        # Above the walls (0.4 high): a waypoint may be decoded inside one, and should still show.
-        return {"pos": np.array([goal[0], goal[1], 0.5]), "size": np.full(3, 0.15), "rgba": rgba,
-                "type": mujoco.mjtGeom.mjGEOM_SPHERE, "label": ""}
-    if env_id.startswith("HandManipulate"):
-        rotation = np.zeros(9)
-        mujoco.mju_quat2Mat(rotation, goal[3:7] / max(np.linalg.norm(goal[3:7]), 1e-8))
-        return {"pos": goal[:3].copy(), "size": np.array([0.03, 0.03, 0.04]), "mat": rotation, "rgba": rgba,
-                "type": mujoco.mjtGeom.mjGEOM_ELLIPSOID, "label": ""}
-    return {"pos": goal[:3].copy(), "size": np.full(3, 0.025), "rgba": rgba,
-            "type": mujoco.mjtGeom.mjGEOM_SPHERE, "label": ""}
-
-
-class Filming:
-    """The agent, acting as it does, with a frame of env 0 taken before each of its actions: the
-    final goal and, for a hierarchy, the subgoal the worker is acting on (the one held, with
-    --replan-every) as markers. The frames and each frame's markers are kept."""
-
-    def __init__(self, agent: Agent, env):
-        self.agent, self.env, self.frames, self.markers = agent, env, [], []
-        unwrapped = env.unwrapped
-        self.renderer = getattr(unwrapped, "mujoco_renderer", None) or unwrapped.point_env.mujoco_renderer
-        camera = next((c for prefix, c in VIDEO_CAMERAS.items() if agent.info.env_id.startswith(prefix)), None)
-        if camera:
-            view = self.renderer._get_viewer(render_mode="rgb_array").cam
-            (view.distance, view.azimuth, view.elevation), view.lookat[:] = camera[:3], camera[3]
-
-    def __getattr__(self, name):
-        return getattr(self.agent, name)
-
-    def act(self, raw_state, raw_goal, rng=None, subgoal=None):
-        agent = self.agent
-        if agent.hierarchical and subgoal is None:
-            subgoal = agent.plan(raw_state, raw_goal)
-        markers = [goal_marker(agent.info.env_id, raw_goal[0], GOAL_RGBA)]
-        if agent.hierarchical:
-            markers.append(goal_marker(agent.info.env_id, agent.goal_norm.denormalise(subgoal)[0].numpy(),
-                                       SUBGOAL_RGBA))
-        viewer = self.renderer._get_viewer(render_mode="rgb_array")
-        for marker in markers:
-            viewer.add_marker(**marker)
-        self.frames.append(self.env.render())
-        self.markers.append(markers)
-        return agent.act(raw_state, raw_goal, rng, subgoal)
-
-
-def record_video(trainer: Trainer, path: str, n_episodes: int, rng: np.random.Generator) -> float:
-    """--eval --video: n_episodes deterministic episodes, one after another in one rendered env, as
-    evaluate plays them; written as .mp4 (full size) or .gif (half size). Returns their success rate."""
-    if not path.lower().endswith((".mp4", ".gif")):
-        raise UsageError(f"--video '{path}' must end in .mp4 or .gif")
-    try:
-        import imageio.v2 as imageio
-        if path.lower().endswith(".mp4"):
-            import imageio_ffmpeg  # noqa: F401
-    except ImportError as error:
-        raise UsageError(f"--video needs {error.name}: pip install -r results/requirements.txt") from None
-    gym = import_gymnasium()
-    env = gym.make(trainer.info.env_id, render_mode="rgb_array")
-    envs = gym.vector.SyncVectorEnv([lambda: env], autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    try:
-        filming = Filming(trainer.agent, env)
-        success = evaluate(filming, envs, trainer.info, n_episodes, rng)
-    except UsageError:
-        raise
-    except Exception as error:  # noqa: BLE001 - a GL context that fails only when first used
-        raise UsageError(f"--video: rendering failed ({describe(error)}); try MUJOCO_GL=egl or osmesa") from None
-    finally:
-        close_envs(envs)
-    frames = filming.frames if path.lower().endswith(".mp4") else [f[::2, ::2] for f in filming.frames]
-    try:
-        if path.lower().endswith(".mp4"):
-            imageio.mimwrite(path, frames, fps=25, macro_block_size=1)
-        else:
-            imageio.mimwrite(path, frames, duration=40, loop=0)
-    except OSError as error:
-        raise UsageError(f"cannot write '{path}' ({describe(error)})") from None
-    return success
-
-
-# ==================================================================================================
-# Export: the worker alone, as an edge device runs it (the paper's split: the planner, decoder and
-# critic stay elsewhere). ONNX, read by onnxruntime and most device runtimes.
-# ==================================================================================================
-class StandaloneWorker(nn.Module):
-    """pi_ll as a device runs it: raw observation (B, S) and goal (B, G) in, raw action (B, A) out, the
-    normalisers and the quadrant routing inside: Agent.act without noise, times max_action. A
-    hierarchy's worker is sent subgoals D(z_w^(N)) in the env's goal units and normalises them without
-    the clips, as Agent.act passes them unclamped; a flat one is sent the goal, clipped as usual."""
-
-    def __init__(self, agent: Agent):
-        super().__init__()
-        self.worker, self.state_norm, self.goal_norm = agent.worker, agent.state_norm, agent.goal_norm
-        self.routes, self.gets_subgoals = agent.s.worker == "quadrants", agent.hierarchical
-        self.max_action = agent.info.max_action
-
-    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        quadrant = quadrant_of(observation) if self.routes else None
-        goal = self.goal_norm.unclipped(goal) if self.gets_subgoals else self.goal_norm(goal)
-        return self.worker(self.state_norm(observation), goal, quadrant) * self.max_action
-
-
-def export_worker(checkpoint: str, out: str) -> int:
-    """--export-worker CKPT OUT: the checkpoint's worker as one ONNX file, checked in onnxruntime
-    against the agent's own action on a real observation."""
-    try:
-        import onnxruntime
-        import onnxscript  # noqa: F401  (torch.onnx's exporter needs onnx and onnxscript)
-    except ImportError as error:
-        raise UsageError(f"--export-worker needs onnx, onnxscript and onnxruntime, and {error.name} is missing: "
-                         "pip install -r results/requirements.txt") from None
-    trainer = load_trained(checkpoint, precision="fp32", threads=1)  # a device computes in fp32
-    try:
-        agent, info = trainer.agent, trainer.info
-        obs, _ = trainer.env.reset(seed=0)
-        observation, final_goal = (obs[k][None].astype(np.float32) for k in ("observation", "desired_goal"))
-        with torch.no_grad():  # what the device is sent: a hierarchy's subgoal in the env's units, or the goal
-            goal = (agent.goal_norm.denormalise(agent.plan(observation, final_goal)) if agent.hierarchical
-                    else torch.from_numpy(final_goal))
-            expected = agent.act(observation, final_goal) * info.max_action
-        exporter_log, batch = logging.getLogger("torch.onnx"), torch.export.Dim("batch")
-        level, exporter_log.level = exporter_log.level, logging.ERROR  # its notes on ops this model lacks
-        try:
-            with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():  # the exporter's progress
-                warnings.simplefilter("ignore")
-                torch.onnx.export(StandaloneWorker(agent).eval(), (torch.from_numpy(observation), goal), out,
-                                  input_names=["observation", "goal"], output_names=["action"], dynamo=True,
-                                  dynamic_shapes=({0: batch}, {0: batch}), external_data=False)
-        except OSError as error:
-            raise UsageError(f"cannot write '{out}' ({describe(error)})") from None
-        finally:
-            exporter_log.setLevel(level)
-        runtime = onnxruntime.InferenceSession(out, providers=["CPUExecutionProvider"])
-        difference = np.abs(runtime.run(None, {"observation": observation, "goal": goal.numpy()})[0] - expected).max()
-    finally:
-        trainer.close()
-    print(f"{out}: the {agent.s.worker} worker of {checkpoint} ({info.env_id}), "
-          f"{sum(p.numel() for p in agent.worker.parameters())} parameters, {os.path.getsize(out) / 1024:.1f} kB\n"
-          f"  inputs: observation (B, {info.state_dim}) and goal (B, {info.goal_dim}), float32 in the env's units"
-          + (" (the goal: the subgoal the planner sends)" if agent.hierarchical else "")
-          + f"; output: action (B, {info.action_dim}) in [-{info.max_action:g}, {info.max_action:g}]\n"
-          f"  onnxruntime against the agent's own action on a real observation: largest difference {difference:.1e}")
-    return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

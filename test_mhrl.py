@@ -27,7 +27,6 @@ import signal
 import subprocess
 import sys
 import time
-import types
 
 import numpy as np
 import pytest
@@ -1376,37 +1375,6 @@ def test_replanning_and_delay_are_logged_taken_by_eval_and_refused_for_the_flat_
     assert rc == 2 and "--replan-every must be at least 1" in err
 
 
-@pytest.mark.parametrize("agent_kind, worker", [("hier", "small"), ("hier", "quadrants"), ("flat", "small")])
-def test_the_exported_worker_gives_the_agents_actions_in_onnxruntime_on_real_states(tmp_path, capsys, agent_kind,
-                                                                                     worker):
-    """--export-worker: raw observation and raw goal in, raw action out, normalisers and the quadrant
-    routing inside. A hierarchy's device is sent the subgoal in the env's goal units, a flat one the
-    goal. onnxruntime's actions are the agent's own (Agent.act, fp32) to 1e-5 on states of the env
-    from 64 resets, which visit all four quadrants of the maze."""
-    import onnxruntime  # results/requirements.txt, which CI installs
-    checkpoint, exported = tmp_path / "run.pt", tmp_path / "worker.onnx"
-    assert run_main(capsys, ["--env", "PointMaze_Medium_Diverse_GR-v3", "--agent", agent_kind, "--worker", worker,
-                             *TINY, "--epochs", "1", "--save", str(checkpoint)])[0] == 0
-    rc, out, err = run_main(capsys, ["--export-worker", str(checkpoint), str(exported)])
-    assert rc == 0 and "largest difference" in out, err
-    assert sorted(os.listdir(tmp_path)) == ["run.pt", "worker.onnx"]  # one file, its weights inside
-    trainer = mhrl.load_trained(str(checkpoint), precision="fp32")
-    try:
-        resets = [trainer.env.reset(seed=seed)[0] for seed in range(64)]
-        agent = trainer.agent
-        state = np.stack([r["observation"] for r in resets]).astype(np.float32)
-        goal = np.stack([r["desired_goal"] for r in resets]).astype(np.float32)
-        expected = agent.act(state, goal) * trainer.info.max_action
-        with torch.no_grad():
-            sent = agent.goal_norm.denormalise(agent.plan(state, goal)).numpy() if agent_kind == "hier" else goal
-    finally:
-        trainer.close()
-    assert len(set(mhrl.quadrant_of(state).tolist())) == 4
-    runtime = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
-    got = runtime.run(None, {"observation": state, "goal": sent})[0]
-    assert got.shape == expected.shape and np.abs(got - expected).max() < 1e-5
-
-
 def test_closing_a_trainer_closes_every_env_it_made_the_probe_env_too():
     """Trainer.close closes the env probe_env built (kept for its compute_reward) as well as the
     vector env; before, the probe env was left open."""
@@ -2140,7 +2108,7 @@ def test_a_damaged_checkpoint_gives_one_line_error_and_exit_code_2(tmp_path, cap
 
 
 # ==================================================================================================
-# Agent files and video
+# Agent files
 # ==================================================================================================
 def states_and_goals(trainer, n=8):
     """n real (observation, desired goal) pairs of the trainer's env, from resets of seeds 0..n-1."""
@@ -2206,7 +2174,6 @@ BAD_AGENT_FILES = [  # (what to write, the flag, words the one-line refusal must
     (lambda agent: b"\x80not a torch file", "--eval", "cannot read"),
     (lambda agent: agent | {"version": 99}, "--eval", "agent file of version 99"),
     (lambda agent: change("agent", "networks", "planner", drop=True)(agent) or agent, "--eval", "planner"),
-    (lambda agent: change("agent", "normalisers", drop=True)(agent) or agent, "--export-worker", "normalisers"),
     (lambda agent: agent, "--resume", "is an agent file"),
 ]
 
@@ -2221,76 +2188,10 @@ def test_a_damaged_or_foreign_agent_file_is_refused_with_one_line(tmp_path, caps
         (tmp_path / "bad.pt").write_bytes(content)
     else:
         torch.save(content, tmp_path / "bad.pt")
-    more = {"--eval": ["--eval-episodes", "2"], "--export-worker": [str(tmp_path / "w.onnx")],
-            "--resume": ["--epochs", "2", "--log", str(tmp_path / "r.csv")]}[flag]
-    args = [flag, str(tmp_path / "bad.pt"), *more, "--threads", "1"] if flag != "--export-worker" else \
-        [flag, str(tmp_path / "bad.pt"), *more]
-    if flag == "--export-worker":
-        pytest.importorskip("onnxruntime")
-    rc, _, err = run_main(capsys, args)
+    more = {"--eval": ["--eval-episodes", "2"], "--resume": ["--epochs", "2", "--log", str(tmp_path / "r.csv")]}[flag]
+    rc, _, err = run_main(capsys, [flag, str(tmp_path / "bad.pt"), *more, "--threads", "1"])
     line = one_error_line(err)
     assert rc == 2 and "bad.pt" in line and message in line, err
-
-
-class RecordingViewer:
-    def __init__(self):
-        self.added, self.cam = [], types.SimpleNamespace(distance=0.0, azimuth=0.0, elevation=0.0, lookat=np.zeros(3))
-
-    def add_marker(self, **marker):
-        self.added.append(marker)
-
-
-class StubRenderedEnv:
-    """What Filming touches of a rendered env: its renderer's viewer and render()."""
-    def __init__(self):
-        self.viewer = RecordingViewer()
-        self.unwrapped = types.SimpleNamespace(mujoco_renderer=types.SimpleNamespace(
-            _get_viewer=lambda render_mode: self.viewer))
-
-    def render(self):
-        return np.zeros((4, 4, 3), np.uint8)
-
-
-def test_the_subgoal_marker_is_at_the_decoded_subgoals_coordinates_and_shows_the_one_held(tmp_path, finished_run):
-    trainer = mhrl.load_trained(str(finished_run[0]))
-    try:
-        agent, env = trainer.agent, StubRenderedEnv()
-        filming = mhrl.Filming(agent, env)
-        state, goal = states_and_goals(trainer, 1)
-        action = filming.act(state, goal)
-        assert np.array_equal(action, agent.act(state, goal))  # filming changes no action
-        goal_marker, subgoal_marker = env.viewer.added
-        decoded = agent.goal_norm.denormalise(agent.plan(state, goal))[0].numpy()  # env units (metres)
-        assert np.allclose(subgoal_marker["pos"], decoded[:3]) and np.allclose(goal_marker["pos"], goal[0, :3])
-        assert not np.allclose(decoded[:3], goal[0, :3])  # so the two could not be confused
-        assert not np.array_equal(subgoal_marker["rgba"], goal_marker["rgba"])
-        # With --replan-every K the worker acts on a subgoal planned earlier: the marker shows that one.
-        held = agent.plan(*states_and_goals(trainer, 2))[1:]
-        filming.act(state, goal, subgoal=held)
-        assert np.allclose(env.viewer.added[3]["pos"], agent.goal_norm.denormalise(held)[0, :3].numpy())
-        assert len(filming.frames) == 2
-    finally:
-        trainer.close()
-    maze = mhrl.goal_marker("PointMaze_Medium_Diverse_GR-v3", np.array([1.5, -2.0]), mhrl.SUBGOAL_RGBA)
-    assert maze["pos"][:2].tolist() == [1.5, -2.0]
-    hand = mhrl.goal_marker("HandManipulateEggRotate-v1", np.array([1.0, 0.9, 0.2, 1.0, 0.0, 0.0, 0.0]),
-                            mhrl.SUBGOAL_RGBA)
-    assert np.allclose(hand["mat"], np.eye(3).ravel()) and hand["pos"].tolist() == [1.0, 0.9, 0.2]
-
-
-def test_a_one_episode_video_renders_a_frame_per_step_or_is_skipped_with_why(tmp_path, capsys, finished_run):
-    pytest.importorskip("imageio")
-    import imageio.v2 as imageio
-    rc, out, err = run_main(capsys, ["--eval", str(finished_run[0]), "--video", str(tmp_path / "episode.gif"),
-                                     "--eval-episodes", "1", "--threads", "1"])
-    if rc == 2 and "OpenGL" in err or "rendering failed" in err:
-        pytest.skip(one_error_line(err))
-    assert rc == 0 and "over 1 episodes" in out, err
-    frames = imageio.mimread(tmp_path / "episode.gif")
-    assert len(frames) == 50 and frames[0].shape == (240, 240, 3)  # FetchPush: 50 steps, half of 480 x 480
-    assert len({frame.tobytes() for frame in frames}) > 1  # the arm moves
-    rc, _, err = run_main(capsys, ["--eval", str(finished_run[0]), "--video", str(tmp_path / "episode.avi")])
-    assert rc == 2 and ".mp4 or .gif" in one_error_line(err)
 
 
 # ==================================================================================================

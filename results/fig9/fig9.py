@@ -24,9 +24,11 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "results", "agents"))
 import mhrl  # noqa: E402
+import video  # noqa: E402  (the markers and the camera of results/agents/video.py)
 
-WAYPOINT_RGBA = [np.array([1.0, 0.55, 0.0, 0.8]), mhrl.SUBGOAL_RGBA]  # hop 1, hop 2 (the worker's subgoal)
+WAYPOINT_RGBA = [np.array([1.0, 0.55, 0.0, 0.8]), video.SUBGOAL_RGBA]  # hop 1, hop 2 (the worker's subgoal)
 
 
 def episode_with_waypoints(trainer: "mhrl.Trainer", env, seed: int) -> tuple[list, bool]:
@@ -51,13 +53,13 @@ def episode_with_waypoints(trainer: "mhrl.Trainer", env, seed: int) -> tuple[lis
     return steps, reached
 
 
-def render_with_markers(filming: "mhrl.Filming", env, step: tuple) -> np.ndarray:
+def render_with_markers(filming: "video.Filming", env, step: tuple) -> np.ndarray:
     raw_state, raw_goal, decoded, _ = step
     viewer = filming.renderer._get_viewer(render_mode="rgb_array")
     env_id = filming.agent.info.env_id
-    viewer.add_marker(**mhrl.goal_marker(env_id, raw_goal[0], mhrl.GOAL_RGBA))
+    viewer.add_marker(**video.goal_marker(env_id, raw_goal[0], video.GOAL_RGBA))
     for waypoint, rgba in zip(decoded, WAYPOINT_RGBA[-len(decoded):]):
-        viewer.add_marker(**mhrl.goal_marker(env_id, waypoint, rgba))
+        viewer.add_marker(**video.goal_marker(env_id, waypoint, rgba))
     return env.render()
 
 
@@ -69,7 +71,7 @@ def main() -> int:
     parser.add_argument("--snapshots", type=int, default=3)
     args = parser.parse_args()
     try:
-        mhrl.choose_offscreen_gl()
+        video.choose_offscreen_gl()
         trainer = mhrl.load_trained(args.agent, precision="fp32", threads=1)
     except mhrl.UsageError as error:
         raise SystemExit(f"fig9.py: error: {error}")
@@ -78,7 +80,7 @@ def main() -> int:
     gym = mhrl.import_gymnasium()
     env = gym.make(trainer.info.env_id, render_mode="rgb_array")
     try:
-        filming = mhrl.Filming(trainer.agent, env)  # its camera: the video's
+        filming = video.Filming(trainer.agent, env)  # its camera: the video's
         steps, reached = episode_with_waypoints(trainer, env, args.seed)
         shown = [round(i * (reached or len(steps)) / args.snapshots) for i in range(args.snapshots)]
         # The episode again, with the same actions (MuJoCo is deterministic), rendered at the shown steps.
