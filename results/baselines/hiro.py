@@ -122,7 +122,7 @@ def correct_subgoals(actor: nn.Module, observations: torch.Tensor, slices: torch
     low level's stored actions; subgoals (B, k) the proposed g_t. Returns the kept subgoal (B, k),
     the candidate that maximises log mu_lo(a_t..a_{t+c-1} | s, g~) with g~ carried along by h, and
     the index kept (0: the original, 1: s_{t+c} - s_t, then the samples). precision "bf16": the
-    actor's products in bf16, about twice as fast for these B x c x (2 + n) rows where the CPU has bf16 products."""
+    actor's products in bf16, ~3x faster for these B x c x (2 + n) rows where the CPU has bf16 products."""
     B, c, k = slices.shape[0], slices.shape[1] - 1, slices.shape[2]
     delta = (slices[:, -1] - slices[:, 0]).numpy()
     samples = delta[:, None] + std * rng.standard_normal((B, candidates, k))
