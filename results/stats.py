@@ -430,11 +430,13 @@ def fmt(point: float, low: float, high: float) -> str:
     return f"{point:.3f} [{low:.3f}, {high:.3f}]"
 
 
-def claims_table(equivalences: str = EQUIVALENCES) -> list[str]:
+def claims_table(equivalences: str = EQUIVALENCES, experiments: set[str] | None = None) -> list[str]:
+    """The claims table; with `experiments`, only the comparisons made in those folders."""
     lines = ["| claim (paper) | comparison (score) | X: IQM [95% CI] | Y: IQM [95% CI] | X − Y per seed "
              "| P(X > Y) [95% CI] | verdict |", "|---|---|---|---|---|---|---|"]
     for claim in CLAIMS:
-        for i, c in enumerate(claim.comparisons):
+        kept = [c for c in claim.comparisons if experiments is None or c.experiment in experiments]
+        for i, c in enumerate(kept):
             logs = {m: side_runs(c.experiment, m) for m in (c.x, c.y) if m != "chance"}
             names = [side(c.experiment, m, c.score)[0] if m == "chance" else side_label(c.experiment, m)
                      for m in (c.x, c.y)]
