@@ -351,6 +351,9 @@ CLAIMS = [
           "(App. F, Fig. 13)",
           [Comparison("fig13", "fig3/fetchpush:hier_reg1", ">", "hier_concat"),
            Comparison("fig13", "flat_concat", ">", "chance")]),
+    Claim("... though it is \"generally less sample-efficient\" than the flat agent with MRN and \"often reaches "
+          "lower final performance\" (App. F, Fig. 13)",
+          [Comparison("fig13", "fig3/fetchpush:flat", ">", "flat_concat")]),
     Claim("On FetchPush the number of hops makes no significant difference (App. A.3, Fig. 8)",
           [Comparison("fig8", h, "=", "fig3/fetchpush:hier_reg1") for h in ["hops1", "hops4"]]),
     Claim("With the capable worker the hierarchy is competitive with the flat agent (Sec. 5.3.2, Fig. 4)",

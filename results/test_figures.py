@@ -88,6 +88,7 @@ def test_the_report_has_the_figures_table_and_only_its_own_claims_with_their_ver
     assert "(6 of 6 runs finished)" in lines[0]
     assert any(line.startswith("| Flat, concat critic (`flat_concat`) | 3 |") for line in lines)
     claims = [line for line in lines if "(`fig13`)" in line]
-    assert len(claims) == 2 and all(line.endswith("| **holds** |") for line in claims)
+    assert len(claims) == 3 and all(line.endswith("| **holds** |") for line in claims[:2])
+    assert claims[2].endswith("| **pending** |")  # Figure 3's flat agent has no logs here
     assert not any("(`fig8`)" in line or "underperforms" in line for line in lines)
     assert claims[0].startswith("| Without MRN's metric") and claims[1].startswith("| 〃 |")
