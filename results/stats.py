@@ -45,8 +45,9 @@ REPS = 2000         # bootstrap resamples; with 3 seeds the 95% interval of the 
 TOLERANCE = 1e-9    # equal scores (means of multiples of 1/20) may differ in the last float bit
 SEEDS_FOR_A_VERDICT = 3  # finished seeds each side of a comparison needs; until then it is "pending"
 
-# Zero-action success rates over 200 episodes: `python results/chance.py FetchPush-v4 FetchPickAndPlace-v4
-# FetchSlide-v4 HandManipulateEggRotate-v1 PointMaze_Medium_Diverse_GR-v3 PointMaze_Medium_Diverse_GDense-v3`.
+# Zero-action success rates over 200 episodes: `python results/studies/chance/chance.py FetchPush-v4
+# FetchPickAndPlace-v4 FetchSlide-v4 HandManipulateEggRotate-v1 PointMaze_Medium_Diverse_GR-v3
+# PointMaze_Medium_Diverse_GDense-v3`.
 CHANCE = {"FetchPush-v4": 0.055, "FetchPickAndPlace-v4": 0.025, "FetchSlide-v4": 0.0,
           "HandManipulateEggRotate-v1": 0.0, "PointMaze_Medium_Diverse_GR-v3": 0.0,
           "PointMaze_Medium_Diverse_GDense-v3": 0.0}

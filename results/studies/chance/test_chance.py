@@ -1,6 +1,11 @@
-"""results/chance.py: the zero-action chance level it measures is the one results/stats.py uses."""
-import chance
-import stats
+"""results/studies/chance/chance.py: the zero-action chance level it measures is the one results/stats.py uses."""
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [HERE, os.path.dirname(os.path.dirname(HERE))]  # chance.py, results/ (stats.py)
+import chance  # noqa: E402
+import stats  # noqa: E402
 
 
 def test_fetchpush_zero_action_success_over_200_episodes_is_the_chance_level_of_the_tables():

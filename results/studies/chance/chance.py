@@ -2,8 +2,8 @@
 success flag at the last step of each episode (as mhrl.py evaluates), over EPISODES episodes with
 reset seeds 0, 1, ...
 
-    python results/chance.py FetchPush-v4 FetchPickAndPlace-v4 FetchSlide-v4 HandManipulateEggRotate-v1
-    python results/chance.py FetchPickAndPlace-v4 --run-seed 2 --epochs 5
+    python results/studies/chance/chance.py FetchPush-v4 FetchPickAndPlace-v4 FetchSlide-v4 HandManipulateEggRotate-v1
+    python results/studies/chance/chance.py FetchPickAndPlace-v4 --run-seed 2 --epochs 5
 
 --run-seed S: instead, the zero action on the evaluation episodes of a run of --seed S, epoch by
 epoch (mhrl.evaluate with the seeds of Trainer.evaluate_epoch), 100 episodes each: what every
@@ -17,7 +17,8 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(HERE))))  # the repository, for mhrl.py
 import mhrl  # noqa: E402
 
 EPISODES = 200
