@@ -185,18 +185,13 @@ def plot_curves(out: str | None = None, equivalences: str = stats.EQUIVALENCES) 
             runs = logs.get(method, [])
             if not runs:
                 continue
-            try:
-                marked = stats.mark(runs, equivalences)
-            except stats.DifferentCode as refusal:
-                print(f"fig3.py: {task} {method}: {refusal}", file=sys.stderr)
+            marked = stats.curve_mark(runs, equivalences, f"fig3.py: {task} {method}")
+            if marked is None:
                 continue
-            iqm, low, high = stats.iqm_curve(np.stack([run["success_rate"][:length] for run in runs]), task, method)
-            steps = runs[0]["env_steps"][:length]
             minutes = np.mean([run["wall_seconds"][:length] for run in runs], axis=0) / 60
-            for axis, x in [(by_steps, steps), (by_minutes, minutes)]:
-                axis.plot(x, iqm, color=STYLES[method], marker="o", ms=2.5,
-                          label=f"{stats.label(method)} ({len(runs)} seed{'s' * (len(runs) != 1)}){marked}")
-                axis.fill_between(x, low, high, color=STYLES[method], alpha=0.15, lw=0)
+            stats.draw_iqm_curve([(by_steps, runs[0]["env_steps"][:length]), (by_minutes, minutes)],
+                                 np.stack([run["success_rate"][:length] for run in runs]), STYLES[method],
+                                 stats.label(method), marked, task, method)
             longer = [run for run in runs if len(run["success_rate"]) > length]
             tail = slice(length - 1, None)  # from the last common epoch on, so that the lines join
             label = f"{stats.label(method)}: {len(longer)} seed{'s' * (len(longer) != 1)} past epoch {length}"

@@ -88,17 +88,12 @@ def plot(name: str, out: str | None = None, equivalences: str = stats.EQUIVALENC
         runs = runs_of.get((experiment, method))
         if not runs:
             continue
-        try:
-            marked = stats.mark(runs, equivalences)
-        except stats.DifferentCode as refusal:
-            print(f"figures.py: {experiment} {method}: {refusal}", file=sys.stderr)
+        marked = stats.curve_mark(runs, equivalences, f"figures.py: {experiment} {method}")
+        if marked is None:
             continue
         colour = COLOURS[k % len(COLOURS)]
-        iqm, low, high = stats.iqm_curve(np.stack([run["success_rate"] for run in runs]), experiment, method)
-        steps = runs[0]["env_steps"]
-        curves.plot(steps, iqm, color=colour, marker="o", ms=2.5,
-                    label=f"{label} ({len(runs)} seed{'s' * (len(runs) != 1)}){marked}")
-        curves.fill_between(steps, low, high, color=colour, alpha=0.15, lw=0)
+        stats.draw_iqm_curve([(curves, runs[0]["env_steps"])], np.stack([run["success_rate"] for run in runs]),
+                             colour, label, marked, experiment, method)
         scores = stats.final_scores(runs)
         seeds = stats.method_seeds(os.path.join(RESULTS, experiment), method)
         x = len(shown)

@@ -30,6 +30,7 @@ import hashlib
 import os
 import re
 import signal
+import sys
 
 import numpy as np
 import scipy.stats
@@ -301,6 +302,26 @@ def iqm_curve(curves: np.ndarray, *names: str) -> tuple[np.ndarray, np.ndarray, 
         return scipy.stats.trim_mean(s.reshape(-1, s.shape[-1]), proportiontocut=0.25, axis=0)
     point, interval = bootstrap({"curve": curves[:, None, :]}, iqm_per_epoch, *names)
     return point["curve"], interval["curve"][0], interval["curve"][1]
+
+
+def curve_mark(runs: list[dict[str, np.ndarray]], equivalences: str, where: str) -> str | None:
+    """mark(runs) for a curve's legend, or None, the refusal said on stderr: such runs get no curve."""
+    try:
+        return mark(runs, equivalences)
+    except DifferentCode as refusal:
+        print(f"{where}: {refusal}", file=sys.stderr)
+        return None
+
+
+def draw_iqm_curve(axes_and_x: list, success: np.ndarray, colour, label: str, marked: str, *names: str) -> None:
+    """On each (axis, x) the per-epoch IQM of success (runs, epochs), its band, and a legend entry
+    'label (N seeds)' with the runs' mark. names: what the runs are (experiment, method), which seed
+    the bootstrap."""
+    iqm, low, high = iqm_curve(success, *names)
+    label = f"{label} ({len(success)} seed{'s' * (len(success) != 1)}){marked}"
+    for axis, x in axes_and_x:
+        axis.plot(x, iqm, color=colour, marker="o", ms=2.5, label=label)
+        axis.fill_between(x, low, high, color=colour, alpha=0.15, lw=0)
 
 
 def improvement_probability(x: np.ndarray, y: np.ndarray, *names: str) -> tuple[float, float, float]:
