@@ -7,9 +7,9 @@
 Which run each agent is was fixed before any trained (jobs.txt here): seed 3 of its Figure 3 method.
 A card evaluates the agent file with `python mhrl.py --eval FILE --threads 1`: the deterministic
 episodes of --seed 0 (100: the jobs' --eval-episodes), in the precision the agent trained in, with
-a Wilson 95% interval, and names the CPU's bf16 engine (AMX, AVX512-BF16 or emulated). On a CPU
-of another engine the products may round differently in the last bit (results/README.md,
-"Precision"), so an episode or two may end otherwise.
+a Wilson 95% interval, and names the CPU: its bf16 engine (AMX, AVX512-BF16 or emulated) and its
+model. On another CPU model, even of the same engine, a product may round otherwise in its last bit
+(results/README.md, "Precision"), so an episode or two may end otherwise.
 """
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ import csv
 import datetime
 import math
 import os
+import platform
 import re
 import subprocess
 import sys
@@ -68,6 +69,21 @@ def bf16_engine() -> str:
     return "AMX" if "amx_bf16" in flags else "AVX512-BF16" if "avx512_bf16" in flags else "emulated"
 
 
+def cpu_model() -> str:
+    """The CPU's vendor, family and model as Linux lists them ('AuthenticAMD family 26 model 2'), or
+    what Python's platform module names elsewhere. oneDNN may block a product's sums otherwise on
+    another model (it sizes its blocks to the caches), so one file's episodes are exact on one model."""
+    fields = {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                fields.setdefault(key.strip(), value.strip())
+    except OSError:
+        return platform.processor() or platform.machine()
+    return f"{fields.get('vendor_id', '?')} family {fields.get('cpu family', '?')} model {fields.get('model', '?')}"
+
+
 def card(name: str) -> dict:
     path = os.path.join(HERE, f"{name}.pt")
     state = mhrl.load_checkpoint(path)
@@ -79,6 +95,7 @@ def card(name: str) -> dict:
             "seed": s["seed"], "epochs": state["training"]["epoch"], "env_steps": state["training"]["env_steps"],
             "success": f"{success:.2f}", "ci_low": f"{low:.2f}", "ci_high": f"{high:.2f}",
             "eval_episodes": episodes, "precision": s["precision"], "bf16_engine": bf16_engine(),
+            "cpu": cpu_model(),
             "file_mb": f"{os.path.getsize(path) / 1e6:.1f}",
             "trained_by": state["provenance"]["code_sha256"], "evaluated_by": mhrl.code_provenance()["code_sha256"],
             "date": datetime.date.today().isoformat(),
@@ -108,7 +125,7 @@ def table(cards: list[dict]) -> str:
     for c in cards:
         rows.append(f"| [`{c['agent']}.pt`]({c['agent']}.pt) | {c['env']} | {c['method']}, seed {c['seed']} | "
                     f"{c['epochs']} epochs, {int(c['env_steps']) // 1000}k env steps | **{c['success']}** "
-                    f"[{c['ci_low']}, {c['ci_high']}], {c['eval_episodes']} episodes | {c['precision']} ({c['bf16_engine']}), {c['date']} | "
+                    f"[{c['ci_low']}, {c['ci_high']}], {c['eval_episodes']} episodes | {c['precision']} ({c['bf16_engine']}, {c['cpu']}), {c['date']} | "
                     f"`{c['trained_by']}` / `{c['evaluated_by']}` | {c['file_mb']} MB |")
     rows += ["", "The commands that trained them (`--log` beside `--save`):", ""]
     rows += [f"- `{c['agent']}`: `{c['command']}`" for c in cards]

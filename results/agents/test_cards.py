@@ -29,11 +29,11 @@ def shipped() -> list[dict]:
 
 @pytest.mark.parametrize("card", shipped(), ids=[c["agent"] for c in shipped()])
 def test_each_shipped_agent_evaluates_to_its_cards_success_rate(card):
-    """Exactly where the CPU's bf16 engine is the card's; elsewhere within the card's interval, as the
-    last bit of a product may round otherwise there."""
+    """Exactly on the card's CPU model; elsewhere within the card's interval, as the last bit of a
+    product may round otherwise there, even with the same bf16 engine."""
     success, episodes = cards.evaluate(os.path.join(HERE, f"{card['agent']}.pt"))
     assert episodes == int(card["eval_episodes"])
-    if card["bf16_engine"] == cards.bf16_engine():
+    if card["cpu"] == cards.cpu_model():
         assert f"{success:.2f}" == card["success"]
     else:
         assert float(card["ci_low"]) <= success <= float(card["ci_high"])
