@@ -1,7 +1,8 @@
-"""The paper's ablation figures (Figs. 4, 5, 8 and 13), each from its logs in results/fig<N>/<method>/
-seed<k>.csv (jobs: results/fig<N>/jobs.txt), drawn beside the Figure 3 runs it is compared with.
+"""The paper's ablation and baseline figures (Figs. 4, 5, 8, 10-13), each from its logs in
+results/fig<N>/<method>/seed<k>.csv (jobs: results/fig<N>/jobs.txt), drawn beside the runs it is
+compared with (Figure 3's, Figure 4's, or HIRO's other workers).
 
-    python results/figures.py              # every figure: its table, its claims' rows, fig<N>/fig<N>.png
+    python results/figures.py              # every figure: its table, its claims' rows, its .png in its folder
     python results/figures.py fig13 fig8   # some of them
 
 Per figure: the table of results/stats.py (per method: seeds, budget, final score per seed, IQM [95%
@@ -30,6 +31,11 @@ RESULTS = stats.RESULTS
 class Figure:
     title: str
     curves: list[tuple[str, str, str]]  # (experiment folder under results/, method, legend label)
+    folder: str = ""  # its own experiment folder under results/, if not its name (Fig. 12 has two)
+
+
+def folder_of(name: str) -> str:
+    return FIGURES[name].folder or name
 
 
 FIGURES = {
@@ -52,6 +58,22 @@ FIGURES = {
         ("fig5", "hier_quadrants_reg0", "Quadrants (λ=0)"),
         ("fig5", "hier_quadrants_reg1", "Quadrants (λ=1)"),
         ("fig3/pointmaze", "hier_reg1", "Hierarchy (λ=1), one small worker (Fig. 3)")]),
+    "fig10": Figure("Fig. 10 (App. B): HIRO, capable (2 × 300) against small (2 × 8) worker, PointMaze Medium, dense reward", [
+        ("fig10", "hiro_capable", "HIRO, capable worker"),
+        ("fig10", "hiro_small", "HIRO, small worker")]),
+    "fig11": Figure("Fig. 11 (App. D): HIRO + Freeze, capable against small worker, PointMaze Medium, dense reward", [
+        ("fig11", "hiro_freeze_capable", "HIRO + Freeze, capable worker"),
+        ("fig11", "hiro_freeze_small", "HIRO + Freeze, small worker"),
+        ("fig10", "hiro_capable", "HIRO, capable worker (Fig. 10)"),
+        ("fig10", "hiro_small", "HIRO, small worker (Fig. 10)")]),
+    "fig12-fetchpush": Figure("Fig. 12 (App. E): sparse reward, capable workers, FetchPush", [
+        ("fig4", "hier_capable", "Ours: hierarchy (λ=1), capable worker (Fig. 4)"),
+        ("fig12/fetchpush", "hiro_capable", "HIRO, capable worker"),
+        ("fig12/fetchpush", "hiro_freeze_capable", "HIRO + Freeze, capable worker")], folder="fig12/fetchpush"),
+    "fig12-pointmaze": Figure("Fig. 12 (App. E): sparse reward, capable workers, PointMaze Medium", [
+        ("fig12/pointmaze", "hier_capable", "Ours: hierarchy (λ=1), capable worker"),
+        ("fig12/pointmaze", "hiro_capable", "HIRO, capable worker"),
+        ("fig12/pointmaze", "hiro_freeze_capable", "HIRO + Freeze, capable worker")], folder="fig12/pointmaze"),
 }
 COLOURS = ["tab:green", "tab:red", "tab:blue", "tab:purple", "tab:orange"]
 
@@ -69,7 +91,7 @@ def figure_runs(name: str) -> dict[tuple[str, str], list[dict[str, np.ndarray]]]
 
 def claim_rows(name: str, equivalences: str = stats.EQUIVALENCES) -> list[str]:
     """The claims-table rows of the comparisons made in this figure's folder."""
-    table = stats.claims_table(equivalences, experiments={name})
+    table = stats.claims_table(equivalences, experiments={folder_of(name)})
     return table if len(table) > 2 else []
 
 
@@ -77,7 +99,7 @@ def plot(name: str, out: str | None = None, equivalences: str = stats.EQUIVALENC
     """The figure's picture, or None while its own folder has no finished run. A method whose seeds
     ran different code gets no curve (stderr says so)."""
     runs_of = figure_runs(name)
-    if not any(experiment == name for experiment, _ in runs_of):  # Figure 3's runs alone are Figure 3
+    if not any(experiment == folder_of(name) for experiment, _ in runs_of):  # the others' runs alone are theirs
         return None
     import matplotlib
     matplotlib.use("Agg")
@@ -105,7 +127,7 @@ def plot(name: str, out: str | None = None, equivalences: str = stats.EQUIVALENC
             finals.errorbar([x + 0.3], [point], yerr=[[point - lo], [hi - point]], color=colour, fmt="D", ms=4,
                             capsize=3)
         shown.append(label)
-    chance = stats.CHANCE[stats.env_of(os.path.join(RESULTS, name))]
+    chance = stats.CHANCE[stats.env_of(os.path.join(RESULTS, folder_of(name)))]
     for axis in (curves, finals):
         axis.axhline(chance, color="0.3", ls=":", lw=1.2, label=f"chance ({chance:g})")
         axis.set_ylim(-0.03, 1.03)
@@ -119,14 +141,14 @@ def plot(name: str, out: str | None = None, equivalences: str = stats.EQUIVALENC
     finals.set_title(f"final score (last {stats.LAST_EPOCHS} evaluations) per seed; ◆ IQM [95% CI]", fontsize=9)
     figure.suptitle(FIGURES[name].title, fontsize=10)
     figure.tight_layout()
-    out = out or os.path.join(RESULTS, name, f"{name}.png")
+    out = out or os.path.join(RESULTS, folder_of(name), f"{name}.png")
     figure.savefig(out, dpi=110)
     plt.close(figure)
     return out
 
 
 def report(name: str, equivalences: str = stats.EQUIVALENCES) -> list[str]:
-    folder = os.path.join(RESULTS, name)
+    folder = os.path.join(RESULTS, folder_of(name))
     done, planned = stats.progress(folder)
     lines = [f"## {FIGURES[name].title} ({done} of {planned} runs finished)", ""]
     if done:

@@ -500,13 +500,16 @@ def experiment_table(folder: str, equivalences: str = EQUIVALENCES) -> list[str]
     for method, runs in experiment_logs(folder).items():
         length = common_length(runs)
         scores = final_scores(runs)
-        minutes = np.mean([run["wall_seconds"][length - 1] for run in runs]) / 60
+        # a baseline's log (hiro.py) times its epochs but keeps no running clock or update count
+        minutes = np.mean([run["wall_seconds"][length - 1] if "wall_seconds" in run
+                           else run["epoch_seconds"][:length].sum() for run in runs]) / 60
+        updates = f"{int(runs[0]['updates'][length - 1]):,}" if "updates" in runs[0] else "—"
         try:
             aggregate = interval_or_pending(scores, experiment_name(folder), method, "final") + mark(runs, equivalences)
         except DifferentCode as refusal:
             aggregate = str(refusal)
         lines.append(f"| {label(method)} (`{method}`) | {len(runs)} | {int(runs[0]['env_steps'][length - 1]):,} | "
-                     f"{int(runs[0]['updates'][length - 1]):,} | {minutes:.1f} | "
+                     f"{updates} | {minutes:.1f} | "
                      f"{', '.join(f'{s:.3f}' for s in scores)} | {aggregate} |")
     return with_note(lines)
 

@@ -92,3 +92,29 @@ def test_the_report_has_the_figures_table_and_only_its_own_claims_with_their_ver
     assert claims[2].endswith("| **pending** |")  # Figure 3's flat agent has no logs here
     assert not any("(`fig8`)" in line or "underperforms" in line for line in lines)
     assert claims[0].startswith("| Without MRN's metric") and claims[1].startswith("| 〃 |")
+
+
+def test_a_figure_of_a_sub_folder_draws_there_and_times_a_baseline_by_its_epochs(write, tmp_path):
+    """Fig. 12 has a folder per task: its FetchPush figure lives in fig12/fetchpush/, compares the
+    method's Fig. 4 runs with HIRO's there, and times HIRO (no running clock, no update count in
+    its log) by the sum of its epochs."""
+    (tmp_path / "fig4").mkdir()
+    (tmp_path / "fig4" / "jobs.txt").write_text("".join(
+        f"hier_capable/seed{k}.csv --env FetchPush-v4 --epochs 4 --seed {k}\n" for k in range(3)))
+    (tmp_path / "fig12").mkdir()
+    (tmp_path / "fig12" / "jobs.txt").write_text("".join(
+        f"fetchpush/{m}/seed{k}.csv results/baselines/hiro.py --env FetchPush-v4 --epochs 4 --seed {k}\n"
+        for m in ["hiro_capable", "hiro_freeze_capable"] for k in range(3)))
+    jobs.results_jobs.cache_clear()
+    for seed in range(3):
+        write("fig4", "hier_capable", seed, 0.9)
+        rows = [{"epoch": e, "env_steps": e * 50000, "success_rate": 0.0, "epoch_seconds": 90.0,
+                 "precision": "bf16", "code_sha256": B, "mhrl_sha256": A} for e in range(1, 5)]
+        mhrl.write_csv(str(tmp_path / "fig12" / "fetchpush" / "hiro_capable" / f"seed{seed}.csv"), rows)
+    assert figures.plot("fig12-fetchpush").endswith(os.path.join("fig12", "fetchpush", "fig12-fetchpush.png"))
+    lines = figures.report("fig12-fetchpush")
+    assert "(3 of 6 runs finished)" in lines[0]
+    assert any(line.startswith("| HIRO, capable worker (`hiro_capable`) | 3 | 200,000 | — | 6.0 |") for line in lines)
+    claims = [line for line in lines if "(`fig12/fetchpush`)" in line]
+    assert len(claims) == 2 and claims[0].endswith("| **holds** |") and claims[1].endswith("| **pending** |")
+    assert not any("(`fig12/pointmaze`)" in line for line in lines)
