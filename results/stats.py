@@ -380,10 +380,11 @@ CLAIMS = [
           [Comparison("fig8", h, "=", "fig3/fetchpush:hier_reg1") for h in ["hops1", "hops4"]]),
     Claim("With the capable worker the hierarchy is competitive with the flat agent (Sec. 5.3.2, Fig. 4)",
           [Comparison("fig4", "hier_capable", "=", "flat_capable")]),
-    Claim("Four small quadrant workers match the capable flat agent at λ=0, and do better at λ=1 "
-          "(Sec. 5.4, Fig. 5)",
+    Claim("Four small quadrant workers match the capable flat agent at λ=0, and with regularisation (λ=1) "
+          "\"performed even better\" (Sec. 5.4, Fig. 5)",
           [Comparison("fig5", "hier_quadrants_reg0", "=", "flat_capable"),
-           Comparison("fig5", "hier_quadrants_reg1", ">", "flat_capable")]),
+           Comparison("fig5", "hier_quadrants_reg1", ">", "flat_capable"),
+           Comparison("fig5", "hier_quadrants_reg1", ">", "hier_quadrants_reg0")]),
     Claim("HIRO's resource-constrained worker fails where its capable worker learns (App. B, Fig. 10; "
           "dense reward, PointMaze instead of AntMaze)",
           [Comparison("fig10", "hiro_capable", ">", "hiro_small")]),
