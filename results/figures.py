@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import textwrap
 import signal
 import sys
 
@@ -137,7 +138,7 @@ def plot(name: str, out: str | None = None, equivalences: str = stats.EQUIVALENC
     curves.set_ylabel("success rate")
     curves.legend(fontsize=7, loc="upper left")
     curves.set_title("IQM over seeds, band its 95% CI", fontsize=9)
-    finals.set_xticks(range(len(shown)), [s.replace(", ", ",\n", 1) for s in shown], fontsize=7)
+    finals.set_xticks(range(len(shown)), [textwrap.fill(s, 18) for s in shown], fontsize=7)
     finals.set_title(f"final score (last {stats.LAST_EPOCHS} evaluations) per seed; ◆ IQM [95% CI]", fontsize=9)
     figure.suptitle(FIGURES[name].title, fontsize=10)
     figure.tight_layout()
