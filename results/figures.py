@@ -17,9 +17,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import textwrap
 import signal
 import sys
+import textwrap
 
 import numpy as np
 
