@@ -1089,7 +1089,9 @@ REQUIRED_COLUMNS = ["epoch", "env_steps", "updates", "success_rate", "critic_los
 
 
 def numbers(rows):
-    return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows]
+    """A log's rows without their timings, nor code_commit: a commit made while the suite runs (a results
+    runner's --commit) changes HEAD between a subprocess's run and this process's cached provenance."""
+    return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS | {"code_commit"}} for row in rows]
 
 
 def test_main_logs_checkpoints_evaluates_and_resumes_exactly(tmp_path, capsys, env_id="FetchPush-v4", horizon=50):
