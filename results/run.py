@@ -214,10 +214,12 @@ class Status:
         self.shown_at = -float("inf")
 
     def update(self, job: Job, text: str | None) -> None:
-        """A job's log as it now is: its epochs and its training wall clock."""
+        """A job's log as it now is: its epochs and its training wall clock (mhrl.py logs it as
+        wall_seconds; hiro.py logs only each epoch's epoch_seconds)."""
         rows = list(csv.DictReader(io.StringIO(text))) if text else []
         self.rows[job.name] = len(rows)
-        self.seconds[job.name] = float(rows[-1].get("wall_seconds") or 0) if rows else 0.0
+        self.seconds[job.name] = (float(rows[-1]["wall_seconds"] or 0) if rows and "wall_seconds" in rows[-1]
+                                  else sum(float(row.get("epoch_seconds") or 0) for row in rows))
 
     def pace(self, job: Job) -> float | None:
         """Wall seconds per epoch: its own log's, else the mean of its configuration's logs."""

@@ -174,6 +174,8 @@ def test_the_eta_takes_each_jobs_pace_from_its_configuration_and_counts_untimed_
     assert "ETA 2 h 20 min for 3 jobs; 1 more, of configurations not yet timed" in status.line()
     status.update(maze, "epoch,wall_seconds\n1,120\n")
     assert status.line().endswith("ETA 3 h 09 min")  # and 49 epochs of 2 min
+    status.update(maze, "epoch,epoch_seconds\n1,100\n2,140\n")  # a hiro.py log: no wall_seconds
+    assert status.pace(maze) == 120 and status.line().endswith("ETA 3 h 08 min")  # and 48 of 2 min
 
 
 def test_a_second_runner_refuses_a_running_job_and_sigint_stops_a_runner_started_with_sigint_ignored(tmp_path):
